@@ -1,0 +1,22 @@
+"""Errors that name the file and the problem."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class KeygnetError(Exception):
+    """Base class of every error this package raises on purpose."""
+
+
+class DataError(KeygnetError):
+    """Bad input data: names the offending file (or record) and what is wrong with it."""
+
+    def __init__(self, path: str | Path | None, problem: str):
+        self.path = None if path is None else Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
+
+
+class ConfigError(KeygnetError):
+    """An invalid option or configuration value."""

@@ -1,0 +1,113 @@
+"""Votes of segment points for keypoints (radial, offset, vector), batched and differentiable in torch.
+
+Shapes: points (B, N, 3) and keypoints (B, K, 3) or (K, 3), both mm in the object frame; poses R (B, 3, 3),
+t (B, 3) mm; intrinsics K (B, 3, 3) or (3, 3). Votes come out keypoint-major: (B, K, N[, D]).
+
+The statistic compared between the vote distributions of two keypoints (`vote_statistic`) is one scalar per
+point and keypoint, chosen so that it carries the regression difficulty and not just the keypoint position:
+
+- radial (RCVPose): the radius ||k - p||, the very quantity regressed.
+- offset (PVN3D/FFB6D): the offset magnitude ||k - p||. The raw 3D offsets k_j - p and k_m - p are the same
+  cloud translated by k_j - k_m, so any distance between them equals ||k_j - k_m|| and only fights the
+  dispersion term; what differs between keypoints, and sets the size of the regression error, is the
+  magnitude. (`statistic="raw"` keeps the 3D offsets for the ablation that shows this.)
+- vector (PVNet): the angle (radians) between each point's unit vote and the mean direction of the votes for
+  that keypoint. The raw unit vectors of two keypoints differ mostly by a rotation (again a function of the
+  keypoint positions); the angular spread is what makes a direction field hard or easy to regress.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+
+VoteType = Literal["radial", "offset", "vector", "vector3d"]
+VOTE_TYPES: tuple[str, ...] = ("radial", "offset", "vector", "vector3d")
+
+_EPS = 1e-9
+
+
+def _batched_keypoints(keypoints: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    if keypoints.dim() == 2:
+        keypoints = keypoints.unsqueeze(0).expand(points.shape[0], -1, -1)
+    return keypoints
+
+
+def radial_votes(points: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
+    """Radial votes (RCVPose): distances (B, K, N) mm from each point to each keypoint."""
+    kp = _batched_keypoints(keypoints, points)
+    diff = kp[:, :, None, :] - points[:, None, :, :]
+    return torch.sqrt((diff * diff).sum(-1) + _EPS)
+
+
+def offset_votes(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor | None = None) -> torch.Tensor:
+    """Offset votes (PVN3D): k - p (B, K, N, 3) mm, rotated into the camera frame when R (B, 3, 3) is given."""
+    kp = _batched_keypoints(keypoints, points)
+    off = kp[:, :, None, :] - points[:, None, :, :]
+    if R is not None:
+        off = torch.einsum("bij,bknj->bkni", R, off)
+    return off
+
+
+def vector3d_votes(points: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
+    """3D unit-vector votes (k - p) / ||k - p|| (B, K, N, 3), object frame."""
+    off = offset_votes(points, keypoints)
+    return off / torch.sqrt((off * off).sum(-1, keepdim=True) + _EPS)
+
+
+def project_points(points_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Pinhole projection of camera-frame points (B, ..., 3) mm to pixels (B, ..., 2); K (B, 3, 3) or (3, 3)."""
+    if K.dim() == 2:
+        K = K.unsqueeze(0).expand(points_cam.shape[0], -1, -1)
+    flat = points_cam.reshape(points_cam.shape[0], -1, 3)
+    uvw = torch.einsum("bij,bnj->bni", K, flat)
+    uv = uvw[..., :2] / uvw[..., 2:3].clamp_min(_EPS)
+    return uv.reshape(*points_cam.shape[:-1], 2)
+
+
+def vector_votes(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                 K: torch.Tensor) -> torch.Tensor:
+    """PVNet 2D votes: unit vectors (B, K, N, 2) in the image from each point's pixel to the keypoint's pixel."""
+    kp = _batched_keypoints(keypoints, points)
+    p_cam = torch.einsum("bij,bnj->bni", R, points) + t[:, None, :]
+    k_cam = torch.einsum("bij,bkj->bki", R, kp) + t[:, None, :]
+    p_uv = project_points(p_cam, K)
+    k_uv = project_points(k_cam, K)
+    d = k_uv[:, :, None, :] - p_uv[:, None, :, :]
+    return d / torch.sqrt((d * d).sum(-1, keepdim=True) + _EPS)
+
+
+def angular_spread(unit_votes: torch.Tensor) -> torch.Tensor:
+    """Angle (B, K, N) radians between each unit vote (B, K, N, D) and the mean direction of its keypoint's votes."""
+    mean = unit_votes.mean(dim=2, keepdim=True)
+    mean = mean / torch.sqrt((mean * mean).sum(-1, keepdim=True) + _EPS)
+    cos = (unit_votes * mean).sum(-1).clamp(-1 + 1e-6, 1 - 1e-6)
+    return torch.acos(cos)
+
+
+def votes(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor | None = None,
+          t: torch.Tensor | None = None, K: torch.Tensor | None = None) -> torch.Tensor:
+    """Raw votes of one scheme: radial (B, K, N), offset (B, K, N, 3), vector (B, K, N, 2), vector3d (B, K, N, 3)."""
+    if vote_type == "radial":
+        return radial_votes(points, keypoints)
+    if vote_type == "offset":
+        return offset_votes(points, keypoints, R)
+    if vote_type == "vector":
+        if R is None or t is None or K is None:
+            raise ValueError("vector votes need the pose (R, t) and the intrinsics K of each segment")
+        return vector_votes(points, keypoints, R, t, K)
+    if vote_type == "vector3d":
+        return vector3d_votes(points, keypoints)
+    raise ValueError(f"unknown vote type {vote_type!r}; expected one of {', '.join(VOTE_TYPES)}")
+
+
+def vote_statistic(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor | None = None,
+                   t: torch.Tensor | None = None, K: torch.Tensor | None = None) -> torch.Tensor:
+    """The scalar compared between keypoints' vote distributions (B, K, N): see the module docstring."""
+    if vote_type in ("radial", "offset"):
+        return radial_votes(points, keypoints)
+    if vote_type in ("vector", "vector3d"):
+        return angular_spread(votes(vote_type, points, keypoints, R, t, K))
+    raise ValueError(f"unknown vote type {vote_type!r}; expected one of {', '.join(VOTE_TYPES)}")
+
