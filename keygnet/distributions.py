@@ -6,9 +6,30 @@ All functions are torch, batched over leading dimensions and differentiable. Sam
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 _EPS = 1e-10
+
+
+def _argsort_f32(a: np.ndarray) -> np.ndarray:
+    """argsort along the last axis of a float32 array via one uint64 sort of (order-preserving bits, index) keys
+    (numpy's vectorised integer sort is much faster than torch's CPU sort; ties keep index order)."""
+    u = np.ascontiguousarray(a).view(np.uint32).astype(np.uint64)
+    key = np.where(u >> np.uint64(31), ~u & np.uint64(0xFFFFFFFF), u | np.uint64(0x80000000))
+    key = (key << np.uint64(32)) | np.arange(a.shape[-1], dtype=np.uint64)
+    return (np.sort(key, axis=-1) & np.uint64(0xFFFFFFFF)).astype(np.int64)
+
+
+def sort_samples(x: torch.Tensor) -> torch.Tensor:
+    """Sorted along the last axis, differentiable like torch.sort(x).values; on the CPU sorted by numpy (faster)."""
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or x.shape[-1] < 2:
+        return torch.sort(x, dim=-1).values
+    a = x.detach().numpy()
+    if not x.requires_grad:
+        return torch.from_numpy(np.sort(a, axis=-1))
+    idx = _argsort_f32(a) if x.dtype == torch.float32 else np.argsort(a, axis=-1, kind="stable")
+    return torch.gather(x, -1, torch.from_numpy(idx))
 
 
 def _quantile_grid(n: int, m: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -38,12 +59,12 @@ def w1_sorted(a_sorted: torch.Tensor, b_sorted: torch.Tensor) -> torch.Tensor:
 
 def w1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Exact 1-D Wasserstein-1 distance between samples a (..., N) and b (..., M) -> (...), same units."""
-    return w1_sorted(torch.sort(a, dim=-1).values, torch.sort(b, dim=-1).values)
+    return w1_sorted(sort_samples(a), sort_samples(b))
 
 
 def pairwise_w1(x: torch.Tensor) -> torch.Tensor:
     """Exact W1 between every pair of rows: x (..., K, N) -> (..., K, K), zero diagonal, symmetric."""
-    s = torch.sort(x, dim=-1).values
+    s = sort_samples(x)
     return (s.unsqueeze(-2) - s.unsqueeze(-3)).abs().mean(-1)
 
 
@@ -76,10 +97,12 @@ def pairwise_sliced_w1(x: torch.Tensor, num_projections: int = 64, generator: to
 
 def soft_histogram(x: torch.Tensor, bins: int, lo: torch.Tensor | float, hi: torch.Tensor | float,
                    bandwidth: float = 1.0) -> torch.Tensor:
-    """Differentiable histogram (..., bins) of samples x (..., N) on [lo, hi], Gaussian kernel, sums to 1.
+    """Differentiable histogram (..., bins) of samples x (..., N) on [lo, hi], sums to 1.
 
-    lo and hi broadcast against x's leading dimensions (shape (...) or scalars); the kernel's standard deviation is
-    `bandwidth` bin widths.
+    Each sample spreads a unit mass over the bins with weights softmax(-z^2 / 2), z its distance to the bin centres
+    in units of `bandwidth` bin widths (a Gaussian soft assignment): as bandwidth -> 0 this is the hard histogram
+    (samples outside [lo, hi] land in the end bins), larger bandwidths smooth it. lo and hi broadcast against x's
+    leading dimensions (shape (...) or scalars).
     """
     lo = torch.as_tensor(lo, dtype=x.dtype, device=x.device)
     hi = torch.as_tensor(hi, dtype=x.dtype, device=x.device)
@@ -87,9 +110,8 @@ def soft_histogram(x: torch.Tensor, bins: int, lo: torch.Tensor | float, hi: tor
     steps = torch.arange(bins, device=x.device, dtype=x.dtype) + 0.5
     centres = lo.unsqueeze(-1) + width.unsqueeze(-1) * steps  # (..., bins)
     z = (x.unsqueeze(-1) - centres.unsqueeze(-2)) / (bandwidth * width).unsqueeze(-1).unsqueeze(-1)
-    w = torch.exp(-0.5 * z * z)  # (..., N, bins)
-    h = w.sum(-2)
-    return h / h.sum(-1, keepdim=True).clamp_min(_EPS)
+    w = torch.softmax(-0.5 * z * z, dim=-1)  # (..., N, bins), each sample sums to 1
+    return w.mean(-2)
 
 
 def kl_divergence(p: torch.Tensor, q: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
@@ -129,3 +151,21 @@ def pairwise_distance(x: torch.Tensor, metric: str = "w1", bins: int = 32, bandw
     pad = 0.05 * (hi - lo) + 1e-6
     h = soft_histogram(x, bins, (lo - pad).unsqueeze(-1), (hi + pad).unsqueeze(-1), bandwidth)  # (..., K, bins)
     return DIVERGENCES[metric](h.unsqueeze(-2), h.unsqueeze(-3))
+
+
+def mean_offdiagonal(d: torch.Tensor) -> torch.Tensor:
+    """Mean over the K(K-1) off-diagonal entries of pairwise matrices (..., K, K) -> (...); needs K >= 2."""
+    k = d.shape[-1]
+    if k < 2 or d.shape[-2] != k:
+        raise ValueError(f"need square pairwise matrices with K >= 2, got {tuple(d.shape[-2:])}")
+    eye = torch.eye(k, dtype=torch.bool, device=d.device)
+    return d.masked_fill(eye, 0).sum((-2, -1)) / (k * (k - 1))
+
+
+def mean_pairwise_distance(x: torch.Tensor, metric: str = "w1", bins: int = 32, bandwidth: float = 1.0) -> torch.Tensor:
+    """Mean distance over all ordered pairs i != j of the K rows' distributions: x (..., K, N) -> (...).
+
+    For the symmetric metrics (w1, js) this is the mean over the K(K-1)/2 unordered pairs; for kl and ce both
+    directions are averaged.
+    """
+    return mean_offdiagonal(pairwise_distance(x, metric, bins, bandwidth))

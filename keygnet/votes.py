@@ -37,8 +37,11 @@ def _batched_keypoints(keypoints: torch.Tensor, points: torch.Tensor) -> torch.T
 def radial_votes(points: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
     """Radial votes (RCVPose): distances (B, K, N) mm from each point to each keypoint."""
     kp = _batched_keypoints(keypoints, points)
-    diff = kp[:, :, None, :] - points[:, None, :, :]
-    return torch.sqrt((diff * diff).sum(-1) + _EPS)
+    sq = None
+    for c in range(3):  # per coordinate: no (B, K, N, 3) temporary (3x faster than summing a last axis of 3)
+        d = kp[:, :, c, None] - points[:, None, :, c]
+        sq = d * d if sq is None else sq + d * d
+    return torch.sqrt(sq + _EPS)
 
 
 def offset_votes(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor | None = None) -> torch.Tensor:
@@ -111,3 +114,28 @@ def vote_statistic(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor
         return angular_spread(votes(vote_type, points, keypoints, R, t, K))
     raise ValueError(f"unknown vote type {vote_type!r}; expected one of {', '.join(VOTE_TYPES)}")
 
+
+
+def vote_magnitude(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor | None = None,
+                   t: torch.Tensor | None = None, K: torch.Tensor | None = None) -> torch.Tensor:
+    """Size of each point's vote (B, K, N): mm for radial/offset/vector3d (||k - p||), pixels for vector (2D)."""
+    if vote_type in ("radial", "offset", "vector3d"):
+        return radial_votes(points, keypoints)
+    if vote_type == "vector":
+        if R is None or t is None or K is None:
+            raise ValueError("vector votes need the pose (R, t) and the intrinsics K of each segment")
+        kp = _batched_keypoints(keypoints, points)
+        p_uv = project_points(torch.einsum("bij,bnj->bni", R, points) + t[:, None, :], K)
+        k_uv = project_points(torch.einsum("bij,bkj->bki", R, kp) + t[:, None, :], K)
+        d = k_uv[:, :, None, :] - p_uv[:, None, :, :]
+        return torch.sqrt((d * d).sum(-1) + _EPS)
+    raise ValueError(f"unknown vote type {vote_type!r}; expected one of {', '.join(VOTE_TYPES)}")
+
+
+def needs_pose(vote_type: str) -> bool:
+    """True when the vote type needs each segment's pose and intrinsics (the PVNet 2D vector field)."""
+    return vote_type == "vector"
+
+
+STATISTIC_UNITS: dict[str, str] = {"radial": "mm", "offset": "mm", "vector": "rad", "vector3d": "rad"}
+MAGNITUDE_UNITS: dict[str, str] = {"radial": "mm", "offset": "mm", "vector": "px", "vector3d": "mm"}

@@ -25,3 +25,43 @@ def bop_reference_path() -> Path:
     if not BOP_REFERENCE.is_file():
         pytest.skip(f"BOP reference errors not found at {BOP_REFERENCE}")
     return BOP_REFERENCE
+
+
+#: Settings of the `synth_root` fixture (tests may read them to know what to expect).
+SYNTH_FIXTURE = dict(scenes=2, images=3, seed=0, objects=("lmo", "can", "box", "mug"), splits=("train_pbr", "test"),
+                     min_objects=3, max_objects=6)
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory, lmo_root) -> Path:
+    """A small synthetic BOP dataset, generated once per test session (~10 s), read-only by convention.
+
+    Contents (keygnet.bop.synth, seed 0): objects = the 8 real LM-O models (ids 1, 5, 6, 8, 9, 10, 11, 12; with
+    models_eval and the shipped models_info) + procedural can (101, continuous symmetry about z), box (102,
+    three discrete half-turn symmetries) and mug (103, no symmetry); splits `train_pbr` (rgb .jpg) and `test`
+    (rgb .png), each 2 scenes (ids 0, 1) x 3 images (ids 0, 1, 2), 640x480, LM intrinsics, 3-6 distinct objects
+    per image at 0.4-1.5 m on a table; 16-bit depth with depth_scale 0.1 (exact, no noise); mask/, mask_visib/,
+    scene_camera.json (cam_K, cam_R_w2c, cam_t_w2c, depth_scale), scene_gt.json, scene_gt_info.json;
+    test_targets_bop19.json, camera.json, dataset_info.md, synth_config.json. Copy it before changing anything.
+    """
+    from keygnet.bop.synth import SynthConfig, generate_dataset
+
+    import os
+
+    cfg = SynthConfig(**SYNTH_FIXTURE, lmo_root=str(lmo_root))
+    try:
+        import fcntl
+    except ImportError:  # no POSIX locks
+        fcntl = None
+    if fcntl is None or not os.environ.get("PYTEST_XDIST_WORKER"):
+        return generate_dataset(tmp_path_factory.mktemp("synth") / "synth", cfg, progress=False)
+    # the pytest-xdist workers of one session share the parent of their base temps: generate once, under a lock
+    shared = tmp_path_factory.getbasetemp().parent
+    out = shared / "keygnet-synth-fixture"
+    with open(shared / "keygnet-synth-fixture.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            generate_dataset(out, cfg, progress=False)  # a finished dataset is found complete and kept
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    return out

@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial.distance import cdist
 
 from ..errors import DataError
 from ..fileio import read_json
@@ -190,12 +192,12 @@ def compute_model_info(model: ObjectModel, symmetries_discrete: np.ndarray | Non
     """models_info entry computed from the mesh: exact diameter (max vertex distance), extents, symmetries."""
     v = model.vertices
     hull = v
-    if len(v) > 3:
+    if len(v) > 64:
         try:
-            hull = v[trimesh.convex.convex_hull(v).vertices] if len(v) > 64 else v
-        except Exception:
+            hull = v[ConvexHull(v).vertices]
+        except QhullError:  # degenerate (flat) point sets: use all vertices
             hull = v
-    d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1)).max()
+    d = max(float(np.max(cdist(hull[i:i + 2048], hull))) for i in range(0, len(hull), 2048))
     mins = v.min(axis=0)
     sizes = v.max(axis=0) - mins
     disc = np.zeros((0, 4, 4)) if symmetries_discrete is None else np.asarray(symmetries_discrete, float).reshape(-1, 4, 4)

@@ -15,6 +15,17 @@ from ..errors import KeygnetError
 
 # modules of keygnet.cli, each registering one or more verbs (in --help order)
 COMMAND_MODULES: list[str] = [
+    "synth",
+    "masks",
+    "segments",
+    "keypoints",
+    "analyze",
+    "export",
+    "train",
+    "optimize",
+    "compare",
+    "pose",
+    "eval_poses",
 ]
 
 

@@ -1,0 +1,174 @@
+"""`keygnet pose-train` and `keygnet pose-estimate`: the keypoint-voting pose estimator (keygnet.pose).
+
+    keygnet pose-train --segments TRAIN.npz --keypoints KP.json --scheme offset --mode mimo --out RUN
+    keygnet pose-estimate --segments TEST.npz --regressor RUN/regressor.pt --out est.csv
+    keygnet pose-estimate --segments TEST.npz --keypoints KP.json --scheme radial --oracle --noise-mm 1 --out est.csv
+    keygnet eval-poses est.csv --dataset ROOT --split test --out SCORES
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+SCHEMES = ("radial", "offset", "vector")
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--segments", type=Path, required=True, help="segment cache (.npz from `keygnet segments`)")
+    p.add_argument("--dataset", type=Path, help="BOP dataset root (default: the one the cache was made from)")
+    p.add_argument("--scheme", choices=SCHEMES, help="voting scheme (default: the keypoint file's vote type)")
+    p.add_argument("--centre", choices=("auto", "yes", "no"), default="auto",
+                   help="add the bbox centre as a keypoint: auto = as the anchor does (PVNet, PVN3D yes; RCVPose no)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("pose-train", help="train the per-point vote regressor (SISO or MIMO) of one voting scheme",
+                       description="Train a small point network that predicts, for every point of a segment (camera "
+                                   "frame, segmentation given), the votes of one scheme for every keypoint. "
+                                   "Checkpoints every epoch in OUT/<net>/checkpoint.pt; final model OUT/regressor.pt.")
+    _add_common(p)
+    p.add_argument("--keypoints", type=Path, required=True, help="keypoint file (keygnet JSON, mm, model frame)")
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--mode", choices=("siso", "mimo"), default="mimo", help="one network per object, or one for all")
+    p.add_argument("--head", choices=("shared", "per_object"), default="shared", help="MIMO output head")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--max-steps", type=int, help="stop each network after this many steps")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--points", type=int, default=512, help="points per segment per step")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--scale-mm", type=float, help="input/vote scale (default: largest model half-extent)")
+    p.add_argument("--val-fraction", type=float, default=0.1, help="held-out segments for validation")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    p.add_argument("--resume", action="store_true", help="continue from the checkpoints in --out")
+    p.set_defaults(func=run_train)
+
+    q = sub.add_parser("pose-estimate", help="vote keypoints and estimate poses; write a BOP results CSV",
+                       description="Votes from a trained regressor (--regressor) or from the GT oracle (--oracle, "
+                                   "with noise growing with the voter-keypoint distance and outliers), then voting "
+                                   "(radial: shell accumulator + trilateration; offset: MeanShift; vector: RANSAC) "
+                                   "and Kabsch (3D) or PnP (2D). Writes OUT (BOP CSV) and OUT.json (keypoint errors).")
+    _add_common(q)
+    src = q.add_mutually_exclusive_group(required=True)
+    src.add_argument("--regressor", type=Path, help="trained regressor (RUN/regressor.pt)")
+    src.add_argument("--oracle", action="store_true", help="GT votes + noise instead of a network")
+    q.add_argument("--keypoints", type=Path, help="keypoint file (required with --oracle; default: the regressor's)")
+    q.add_argument("--out", type=Path, required=True, help="results CSV")
+    q.add_argument("--noise-mm", type=float, default=0.0, help="oracle: displacement sigma at distance 0 (mm)")
+    q.add_argument("--noise-per-100mm", type=float, default=0.0, help="oracle: sigma growth per 100 mm of distance")
+    q.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
+    q.add_argument("--resolution-mm", type=float, default=5.0, help="radial: accumulator voxel (RCVPose: 5 mm)")
+    q.add_argument("--bandwidth-mm", type=float, default=80.0, help="offset: MeanShift bandwidth (PVN3D 80, FFB6D 40)")
+    q.add_argument("--hypotheses", type=int, default=128, help="vector: RANSAC hypotheses per round")
+    q.add_argument("--inlier-cos", type=float, default=0.99, help="vector: inlier test cos > this")
+    q.add_argument("--pnp", choices=("epnp", "ransac"), default="epnp", help="vector: PnP solver")
+    q.add_argument("--device", default="cpu", help="regressor device")
+    q.set_defaults(func=run_estimate)
+
+
+def _dataset(args: argparse.Namespace, seg):
+    from ..bop.dataset import BopDataset
+    from ..errors import ConfigError
+
+    root = args.dataset or seg.meta.get("dataset")
+    if not root:
+        raise ConfigError("the segment cache does not name its dataset: pass --dataset ROOT")
+    return BopDataset(root)
+
+
+def _scheme(args: argparse.Namespace, vote_type: str | None) -> str:
+    from ..errors import ConfigError
+
+    scheme = args.scheme or vote_type
+    if scheme not in SCHEMES:
+        raise ConfigError(f"pass --scheme (one of {', '.join(SCHEMES)}); the keypoint file says {vote_type!r}")
+    return scheme
+
+
+def _keypoints(args: argparse.Namespace, ds, scheme: str):
+    from ..keypoints.io import load_keypoints
+    from ..pose.targets import model_centres, scheme_keypoints
+
+    kpset = load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids)
+    add = None if args.centre == "auto" else args.centre == "yes"
+    return kpset, scheme_keypoints(kpset.keypoints, model_centres(ds.models_info), scheme, add)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from ..keypoints.io import load_keypoints
+    from ..pose.regressor import RegressorConfig, dataset_scale, train_regressor
+    from ..segments import SegmentSet
+
+    seg = SegmentSet.load(args.segments)
+    ds = _dataset(args, seg)
+    scheme = _scheme(args, load_keypoints(args.keypoints).vote_type if args.scheme is None else args.scheme)
+    _, kps = _keypoints(args, ds, scheme)
+    train, val = seg.split(args.val_fraction, args.seed) if args.val_fraction > 0 else (seg, None)
+    k = len(next(iter(kps.values())))
+    config = RegressorConfig(scheme=scheme, mode=args.mode, head=args.head, num_keypoints=k,
+                             scale_mm=args.scale_mm or dataset_scale(ds.models_info, seg.object_ids),
+                             train_points=args.points, batch_size=args.batch_size, epochs=args.epochs,
+                             max_steps=args.max_steps, lr=args.lr, seed=args.seed, device=args.device)
+    res = train_regressor(train, kps, config, out_dir=args.out, val=val, resume=args.resume,
+                          progress=not args.no_progress, obj_ids=seg.object_ids)
+    for name, hist in res.history.items():
+        if hist:
+            last = hist[-1]
+            val_txt = f", val vote error {last['val_err']:.2f} {'deg' if scheme == 'vector' else 'mm'}" \
+                if "val_err" in last else ""
+            print(f"{name}: {last['epoch']} epochs, {last['step']} steps, {last['elapsed_s']:.0f} s, "
+                  f"train loss {last['train_loss']:.4f}{val_txt}")
+    print(f"wrote {args.out / 'regressor.pt'}")
+    return 0
+
+
+def run_estimate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ..errors import ConfigError
+    from ..fileio import write_json
+    from ..pose.fitting import PnPConfig
+    from ..pose.oracle import OracleConfig, OracleVotes
+    from ..pose.pipeline import PipelineConfig, estimate_poses
+    from ..pose.regressor import VoteRegressor
+    from ..pose.voting import OffsetConfig, RadialConfig, VectorConfig, VotingConfig
+    from ..segments import SegmentSet
+
+    seg = SegmentSet.load(args.segments)
+    ds = _dataset(args, seg)
+    if args.regressor is not None:
+        source = VoteRegressor.load(args.regressor, device=args.device)
+        scheme = source.scheme
+        if args.scheme and args.scheme != scheme:
+            raise ConfigError(f"the regressor predicts {scheme!r} votes, not {args.scheme!r}")
+        kps = source.keypoints
+        if args.keypoints is not None:
+            _, kps = _keypoints(args, ds, scheme)
+    else:
+        if args.keypoints is None:
+            raise ConfigError("--oracle needs --keypoints")
+        from ..keypoints.io import load_keypoints
+
+        scheme = _scheme(args, load_keypoints(args.keypoints).vote_type if args.scheme is None else args.scheme)
+        _, kps = _keypoints(args, ds, scheme)
+        source = OracleVotes(scheme, OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed))
+    missing = sorted(set(seg.object_ids) - set(kps))
+    if missing:
+        raise ConfigError(f"no keypoints for objects {missing} of the segments")
+    voting = VotingConfig(RadialConfig(resolution_mm=args.resolution_mm, seed=args.seed),
+                          OffsetConfig(bandwidth_mm=args.bandwidth_mm, seed=args.seed),
+                          VectorConfig(hypotheses=args.hypotheses, inlier_cos=args.inlier_cos, seed=args.seed))
+    config = PipelineConfig(scheme=scheme, voting=voting, pnp=PnPConfig(method=args.pnp, seed=args.seed))
+    model_points = {o: ds.model(o, eval=True).vertices[::10] for o in seg.object_ids} if scheme == "radial" else None
+    res = estimate_poses(seg, kps, source, config, model_points=model_points, progress=not args.no_progress)
+    res.write_bop_csv(args.out)
+    per_obj = {str(o): float(np.nanmean(res.kp_err_mm[res.obj_ids == o])) for o in seg.object_ids}
+    summary = res.summary()
+    write_json(args.out.with_suffix(".json"), {"scheme": scheme, "summary": summary, "kp_err_mm_per_object": per_obj,
+                                               "source": "regressor" if args.regressor else "oracle"})
+    print(f"{scheme}: {int(summary['segments'])} segments, {summary['ok']:.1%} with a pose, mean keypoint error "
+          f"{summary['kp_err_mm']:.2f} mm, {summary['vote_s'] * 1000:.0f} ms voting per segment")
+    print(f"wrote {args.out} (score it with `keygnet eval-poses {args.out} --dataset {ds.root} --split ...`)")
+    return 0

@@ -1,0 +1,304 @@
+"""The comparison: heuristic, searched, directly optimised and KeyGNet keypoints, scored on held-out segments.
+
+Sets, for one vote type and keypoint count K:
+- FPS-K (PVNet's FPS on the model surface);
+- BBox: RCVPose's corners (oriented box, x2 about the origin; rows 1..K of Outside9) and, for K < 8, the K corners of
+  the model box with minimum vote distance on the TRAINING segments ("BBox-min"); for K = 8, the 8 box corners;
+- random search (the paper's supplementary baseline, scored on the training segments);
+- direct optimisation (keygnet.optimize) for every dispersion weight of the sweep, on the training segments;
+- KeyGNet read-outs (keypoint files of runs trained with `keygnet train`, or trained here with --train), labelled by
+  their dispersion weight.
+All are scored with keygnet.analysis on the HELD-OUT segments: mean pairwise vote distance and minimum pairwise
+keypoint distance (fraction of the diameter) per object. A learned set dominates a heuristic on an object when its
+vote distance is lower and its minimum keypoint distance is at least the heuristic's; for each heuristic and each
+learned family the report lists the dispersion weights (one for all objects) at which it dominates on every object.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import ConfigError
+from .fileio import write_json
+from .keypoints.io import KeypointSet, load_keypoints, save_keypoints
+from .segments import SegmentSet
+
+MIN_SEPARATION = 0.25  # every learned set must keep its keypoints this fraction of the diameter apart
+
+
+@dataclass
+class CompareConfig:
+    """What the comparison runs (see the module docstring)."""
+
+    vote_type: str = "radial"
+    num_keypoints: int = 3
+    weights: tuple[float, ...] = (0.03, 0.1, 0.3, 1.0)
+    metric: str = "w1"
+    seed: int = 0
+    optimize_steps: int = 200
+    optimize_segments: int = 64
+    optimize_points: int = 256
+    random_candidates: int = 1000
+    analysis_segments: int | None = 200
+    analysis_points: int | None = 512
+    bound_radius: float = 2.0
+    min_separation: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class CompareResult:
+    """The analysis of every set, the sweep families and the domination verdicts."""
+
+    analysis: Any  # keygnet.analysis.AnalysisResult
+    heuristics: list[str]
+    families: dict[str, dict[float, str]]  # family -> {weight: set name}
+    domination: list[dict[str, Any]]
+    separation: list[dict[str, Any]]
+    config: CompareConfig
+    files: dict[str, str] = field(default_factory=dict)
+
+
+def weight_label(w: float) -> str:
+    return f"{w:g}"
+
+
+def heuristic_sets(ds, train: SegmentSet, cfg: CompareConfig, obj_ids: list[int]) -> dict[str, KeypointSet]:
+    """FPS-K, RCVPose corners, min-distance corners (K < 8) or all 8 corners, random search."""
+    from .keypoints.heuristics import RandomSearchConfig, make_bbox_set, make_fps_set, make_random_set
+
+    k = cfg.num_keypoints
+    out = {f"FPS-{k}": make_fps_set(ds, k, obj_ids, seed=cfg.seed)}
+    if k <= 8:
+        out["RCVPose"] = make_bbox_set(ds, k, obj_ids, layout="rcvpose", seed=cfg.seed)
+    if k < 8:
+        out["BBox-min"] = make_bbox_set(ds, k, obj_ids, select="min", segments=train, vote_type=cfg.vote_type,
+                                        metric=cfg.metric, max_segments=cfg.optimize_segments,
+                                        points=cfg.optimize_points, seed=cfg.seed)
+    elif k == 8:
+        out["BBox"] = make_bbox_set(ds, 8, obj_ids, seed=cfg.seed)
+    rs = RandomSearchConfig(candidates=cfg.random_candidates, max_segments=cfg.optimize_segments,
+                            points=cfg.optimize_points)
+    out["Random"] = make_random_set(ds, k, train, obj_ids, vote_type=cfg.vote_type, metric=cfg.metric, config=rs,
+                                    seed=cfg.seed)
+    return out
+
+
+def optimized_sets(ds, train: SegmentSet, cfg: CompareConfig, obj_ids: list[int],
+                   progress: bool = False) -> dict[float, KeypointSet]:
+    """Direct optimisation at every dispersion weight of the sweep."""
+    from .optimize import OptimizeConfig, optimize_keypoints, optimized_keypoint_set
+    from .train.loss import LossConfig
+
+    out = {}
+    for w in cfg.weights:
+        oc = OptimizeConfig(num_keypoints=cfg.num_keypoints,
+                            loss=LossConfig(vote_type=cfg.vote_type, metric=cfg.metric, dispersion_weight=w,
+                                            min_separation=cfg.min_separation),
+                            steps=cfg.optimize_steps, max_segments=cfg.optimize_segments, points=cfg.optimize_points,
+                            bound_radius=cfg.bound_radius, seed=cfg.seed)
+        res = optimize_keypoints(ds, train, oc, obj_ids, progress=progress)
+        out[w] = optimized_keypoint_set(ds, res, oc)
+    return out
+
+
+def domination_table(analysis, heuristics: Sequence[str], families: dict[str, dict[float, str]],
+                     objects: Sequence[int]) -> list[dict[str, Any]]:
+    """For each heuristic and family: the weights at which the family dominates on every object, and per object."""
+    rows = []
+    for h in heuristics:
+        for fam, sets in families.items():
+            ok_weights, per_w = [], {}
+            for w, name in sorted(sets.items()):
+                verdicts = {}
+                for o in objects:
+                    if not (analysis.has(h, o) and analysis.has(name, o)):
+                        continue
+                    rh, rl = analysis.row(h, o), analysis.row(name, o)
+                    verdicts[o] = {"heuristic_vote": rh.vote_distance, "heuristic_min": rh.dispersion_min,
+                                   "learned_vote": rl.vote_distance, "learned_min": rl.dispersion_min,
+                                   "dominates": bool(rl.vote_distance < rh.vote_distance
+                                                     and rl.dispersion_min >= rh.dispersion_min)}
+                per_w[w] = verdicts
+                if verdicts and all(v["dominates"] for v in verdicts.values()):
+                    ok_weights.append(w)
+            rows.append({"heuristic": h, "family": fam, "weights_dominating_all": ok_weights, "per_weight": per_w})
+    return rows
+
+
+def separation_table(analysis, families: dict[str, dict[float, str]], objects: Sequence[int],
+                     floor: float = MIN_SEPARATION) -> list[dict[str, Any]]:
+    """Minimum pairwise keypoint distance (fraction of the diameter) of every learned set, and whether >= floor."""
+    rows = []
+    for fam, sets in families.items():
+        for w, name in sorted(sets.items()):
+            mins = {o: analysis.row(name, o).dispersion_min for o in objects if analysis.has(name, o)}
+            rows.append({"family": fam, "weight": w, "set": name, "min_over_objects": min(mins.values()),
+                         "ok": bool(min(mins.values()) >= floor), "per_object": mins})
+    return rows
+
+
+def run_comparison(ds, train: SegmentSet, test: SegmentSet, cfg: CompareConfig, out_dir: str | Path,
+                   keygnet: dict[float, KeypointSet] | None = None, progress: bool = True) -> CompareResult:
+    """Build every set, score them on the held-out segments, write OUT/compare.{md,json}, tradeoff.png, sets/."""
+    from .analysis import analyze
+
+    out = Path(out_dir)
+    (out / "sets").mkdir(parents=True, exist_ok=True)
+    have = set(train.object_ids) & set(test.object_ids)
+    obj_ids = [o for o in ds.obj_ids if o in have]
+    if not obj_ids:
+        raise ConfigError("no object has both training and held-out segments")
+    sets: dict[str, KeypointSet] = {}
+    heur = heuristic_sets(ds, train, cfg, obj_ids)
+    sets.update(heur)
+    families: dict[str, dict[float, str]] = {"optimize": {}}
+    for w, ks in optimized_sets(ds, train, cfg, obj_ids, progress).items():
+        name = f"Optimize w={weight_label(w)}"
+        sets[name] = ks
+        families["optimize"][w] = name
+    if keygnet:
+        families["keygnet"] = {}
+        for w, ks in sorted(keygnet.items()):
+            name = f"KeyGNet w={weight_label(w)}"
+            sets[name] = ks
+            families["keygnet"][w] = name
+    for name, ks in sets.items():
+        save_keypoints(out / "sets" / (name.replace(" ", "_").replace("=", "") + ".json"), ks)
+    analysis = analyze(sets, test, cfg.vote_type, ds.models_info, cfg.metric, cfg.analysis_segments,
+                       cfg.analysis_points, cfg.seed)
+    objects = [o for o in analysis.objects]
+    dom = domination_table(analysis, list(heur), families, objects)
+    sep = separation_table(analysis, families, objects)
+    result = CompareResult(analysis, list(heur), families, dom, sep, cfg)
+    analysis.save(out, "analysis")
+    result.files["plot"] = str(plot_tradeoff(result, out / "tradeoff.png"))
+    md = out / "compare.md"
+    md.write_text(compare_markdown(result))
+    result.files["markdown"] = str(md)
+    write_json(out / "compare.json", compare_json(result))
+    return result
+
+
+def compare_json(r: CompareResult) -> dict[str, Any]:
+    def clean(v):
+        if isinstance(v, float) and math.isnan(v):
+            return None
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v
+
+    return clean({"config": r.config.to_dict(), "heuristics": r.heuristics,
+                  "families": {f: {weight_label(w): n for w, n in s.items()} for f, s in r.families.items()},
+                  "domination": r.domination, "separation": r.separation, "analysis": r.analysis.to_json()})
+
+
+def _fmt(v: float, d: int = 2) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{d}f}"
+
+
+def compare_markdown(r: CompareResult) -> str:
+    a = r.analysis
+    unit = "mm" if r.config.vote_type in ("radial", "offset") else "rad"
+    lines = [f"## {r.config.vote_type}, {r.config.num_keypoints} keypoints (held-out segments)", "",
+             f"Mean pairwise vote distance (W1 of the vote statistic, {unit}) / minimum pairwise keypoint distance "
+             "(fraction of the diameter), per object.", ""]
+    names = a.names
+    lines += ["| set | " + " | ".join(str(o) for o in a.objects) + " | all |",
+              "|---|" + "---:|" * (len(a.objects) + 1)]
+    for n in names:
+        cells = []
+        for o in [*a.objects, "all"]:
+            if a.has(n, o):
+                row = a.row(n, o)
+                cells.append(f"{_fmt(row.vote_distance)} / {_fmt(row.dispersion_min)}")
+            else:
+                cells.append("-")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    lines += ["", "Domination (lower vote distance and minimum keypoint distance at least the heuristic's, on every "
+                  "object, at one dispersion weight for all objects):", "",
+              "| heuristic | family | weights dominating on every object | objects dominated at the best weight |",
+              "|---|---|---|---|"]
+    for d in r.domination:
+        best_w, best_n = None, -1
+        for w, per in d["per_weight"].items():
+            n = sum(v["dominates"] for v in per.values())
+            if n > best_n:
+                best_w, best_n = w, n
+        total = len(next(iter(d["per_weight"].values()), {}))
+        ws = ", ".join(weight_label(w) for w in d["weights_dominating_all"]) or "**none**"
+        lines.append(f"| {d['heuristic']} | {d['family']} | {ws} | {best_n}/{total} (w={weight_label(best_w)}) |"
+                     if best_w is not None else f"| {d['heuristic']} | {d['family']} | {ws} | - |")
+    lines += ["", f"Separation floor ({MIN_SEPARATION:g} x diameter) of every learned set:", "",
+              "| family | weight | min over objects | >= floor |", "|---|---:|---:|:---:|"]
+    for s in r.separation:
+        lines.append(f"| {s['family']} | {weight_label(s['weight'])} | {_fmt(s['min_over_objects'])} | "
+                     f"{'yes' if s['ok'] else '**no**'} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
+    """Vote distance vs minimum keypoint distance per object (+ mean), heuristics as markers, sweeps as lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a = r.analysis
+    panels = [*a.objects, "all"]
+    ncol = min(3, len(panels))
+    nrow = int(math.ceil(len(panels) / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.4 * nrow), squeeze=False)
+    markers = ["o", "s", "^", "D", "v", "P"]
+    colors = {"optimize": "tab:blue", "keygnet": "tab:red"}
+    for ax, obj in zip(axes.flat, panels):
+        for i, h in enumerate(r.heuristics):
+            if a.has(h, obj):
+                row = a.row(h, obj)
+                ax.scatter(row.dispersion_min, row.vote_distance, marker=markers[i % len(markers)], color="k",
+                           zorder=3, label=h)
+        for fam, sets in r.families.items():
+            pts = [(a.row(n, obj).dispersion_min, a.row(n, obj).vote_distance, w)
+                   for w, n in sorted(sets.items()) if a.has(n, obj)]
+            if not pts:
+                continue
+            xs, ys, ws = zip(*pts)
+            ax.plot(xs, ys, "-o", color=colors.get(fam, None), ms=3, label=f"{fam} (w sweep)")
+            for x, y, w in pts:
+                ax.annotate(weight_label(w), (x, y), fontsize=6, xytext=(2, 2), textcoords="offset points")
+        ax.axvline(MIN_SEPARATION, color="0.7", lw=0.8, ls="--")
+        ax.set_title(f"object {obj}" if obj != "all" else "mean over objects", fontsize=9)
+        ax.set_xlabel("min pairwise keypoint distance / diameter", fontsize=8)
+        ax.set_ylabel("mean pairwise vote distance", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(6, len(labels)), fontsize=7)
+    fig.suptitle(f"{r.config.vote_type}, {r.config.num_keypoints} keypoints: trade-off on held-out segments", fontsize=10)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.96))
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def load_keygnet_sets(paths: Sequence[str | Path], known_obj_ids=None) -> dict[float, KeypointSet]:
+    """KeyGNet keypoint files labelled by their params['dispersion_weight']."""
+    out = {}
+    for p in paths:
+        ks = load_keypoints(p, known_obj_ids)
+        w = ks.params.get("dispersion_weight")
+        if w is None:
+            raise ConfigError(f"{p}: keypoint file has no params.dispersion_weight (not a `keygnet train` read-out?)")
+        out[float(w)] = ks
+    return out

@@ -1,0 +1,344 @@
+"""DGCNN / EdgeConv in pure PyTorch, channel-last: points (B, N, C) -> one global feature -> head outputs.
+
+EdgeConv (Wang et al. 2019): y_i = max_j act(norm(W [x_j - x_i, x_i])) over the k nearest neighbours j of i.
+This implementation computes exactly that (see tests/test_model_dgcnn.py, which checks it against the naive
+per-edge form, values and gradients) while doing far less work:
+
+- The linear layer on the edge feature splits: W [x_j - x_i, x_i] = W_d x_j + (W_c - W_d) x_i with W = [W_d, W_c],
+  so both products are taken per point (N rows, not N·k) and only gathered and added per edge.
+- The normalisation used here (LayerNorm as Ba et al. define it, one mean and variance per sample over all units of the
+  layer, or BatchNorm, one per channel over the batch), followed by a per-channel affine map and LeakyReLU, is a
+  monotone function of each channel of the edge feature: increasing where the channel's gain is >= 0, decreasing
+  where it is negative. So the max over neighbours commutes with it: max_j f(e_ij) = f(max_j e_ij) (or f(min_j e_ij)),
+  and the statistics need only sums of e and e^2 over the edges, which are per-point quantities
+  (sum_j x_j and the in-degree of each point). No per-edge tensor is kept for the backward pass; peak memory is
+  one transient (B, N, k, C) gather per layer.
+- kNN: squared distances by one batched matrix product, then topk; the first graph is built on xyz (the spatial
+  neighbourhood; colours would link points across the object), later graphs in feature space (dynamic graph).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+NORMS: tuple[str, ...] = ("layer", "batch", "none")
+
+
+@torch.no_grad()
+def knn(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices (B, N, k) of the k nearest points (itself included) of each of N points x (B, N, C), by L2."""
+    sq = (x * x).sum(-1)
+    d = torch.baddbmm(sq.unsqueeze(2), x, x.transpose(1, 2), alpha=-2.0) + sq.unsqueeze(1)
+    return d.topk(min(k, x.shape[1]), dim=-1, largest=False).indices
+
+
+def global_index(idx: torch.Tensor) -> torch.Tensor:
+    """Per-sample neighbour indices (B, N, k) -> rows of the flattened (B*N) point array (B, N, k)."""
+    b, n, _ = idx.shape
+    return idx + (torch.arange(b, device=idx.device) * n).view(b, 1, 1)
+
+
+def _gather_max_sum_backward(g_mx: torch.Tensor | None, g_s: torch.Tensor | None, src: torch.Tensor,
+                             gidx: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Adjoint of (max_k a[idx], sum_k a[idx]) with respect to a (B, N, C); differentiable (double backward)."""
+    b, n, c = shape
+    k = gidx.shape[-1]
+    dtype = g_mx.dtype if g_mx is not None else g_s.dtype
+    device = src.device
+    grad = torch.zeros(b * n * c, dtype=dtype, device=device)
+    if g_mx is not None:
+        flat_src = (src * c + torch.arange(c, device=device)).reshape(-1)
+        grad = grad.scatter_add(0, flat_src, g_mx.reshape(-1))
+    grad = grad.view(b * n, c)
+    if g_s is not None:
+        g = g_s.reshape(b * n, c)
+        flat_idx = gidx.reshape(b * n, k)
+        if torch.is_grad_enabled():  # building a graph of the backward: out-of-place ops only
+            grad = grad.index_add(0, flat_idx.reshape(-1), g.unsqueeze(1).expand(b * n, k, c).reshape(-1, c))
+        else:
+            for j in range(k):
+                grad.index_add_(0, flat_idx[:, j], g)
+    return grad.view(b, n, c)
+
+
+class _GatherMaxSum(torch.autograd.Function):
+    """(max_k a[idx], sum_k a[idx]) for a (B, N, C) and global neighbour rows gidx (B, N, k)."""
+
+    @staticmethod
+    def forward(ctx, a: torch.Tensor, gidx: torch.Tensor):  # type: ignore[override]
+        b, n, c = a.shape
+        k = gidx.shape[-1]
+        g = a.reshape(b * n, c).index_select(0, gidx.reshape(-1)).view(b, n, k, c)
+        mx, am = g.max(dim=2)
+        s = g.sum(dim=2)
+        src = torch.gather(gidx, 2, am)  # (B, N, C) flattened row of the winning neighbour, per channel
+        ctx.save_for_backward(src, gidx)
+        ctx.shape = (b, n, c)
+        return mx, s
+
+    @staticmethod
+    def backward(ctx, g_mx, g_s):  # type: ignore[override]
+        src, gidx = ctx.saved_tensors
+        return _GatherMaxSumBackward.apply(g_mx, g_s, src, gidx, ctx.shape), None
+
+
+class _GatherMaxSumBackward(torch.autograd.Function):
+    """The adjoint as its own function, so that a double backward (input-gradient penalty) works."""
+
+    @staticmethod
+    def forward(ctx, g_mx, g_s, src, gidx, shape):  # type: ignore[override]
+        ctx.save_for_backward(src, gidx)
+        ctx.shape = shape
+        with torch.no_grad():
+            return _gather_max_sum_backward(g_mx, g_s, src, gidx, shape)
+
+    @staticmethod
+    def backward(ctx, gg):  # type: ignore[override]
+        # the adjoint is linear in (g_mx, g_s): its own adjoint is the forward gather at the saved winners
+        src, gidx = ctx.saved_tensors
+        b, n, c = ctx.shape
+        flat = gg.reshape(b * n, c)
+        g_mx = flat.reshape(-1).gather(0, (src * c + torch.arange(c, device=gg.device)).reshape(-1)).view(b, n, c)
+        k = gidx.shape[-1]
+        g_s = flat.index_select(0, gidx.reshape(-1)).view(b, n, k, c).sum(2)
+        return g_mx, g_s, None, None, None
+
+
+def gather_max_sum(a: torch.Tensor, gidx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """max and sum over neighbours of per-point rows a (B, N, C), gidx (B, N, k) global rows -> (B, N, C) each."""
+    return _GatherMaxSum.apply(a, gidx)
+
+
+def _kaiming_uniform(weight: torch.Tensor) -> None:
+    nn.init.kaiming_uniform_(weight, a=math.sqrt(5))  # nn.Linear / Conv default
+
+
+class EdgeConv(nn.Module):
+    """y_i = max_j LeakyReLU(norm(W [x_j - x_i, x_i])): (B, N, C_in), neighbours (B, N, k) -> (B, N, C_out)."""
+
+    def __init__(self, c_in: int, c_out: int, norm: str = "layer", slope: float = 0.2, eps: float = 1e-5,
+                 momentum: float = 0.1):
+        super().__init__()
+        if norm not in NORMS:
+            raise ValueError(f"unknown norm {norm!r}; expected one of {', '.join(NORMS)}")
+        self.c_in, self.c_out, self.norm, self.slope, self.eps, self.momentum = c_in, c_out, norm, slope, eps, momentum
+        self.weight = nn.Parameter(torch.empty(c_out, 2 * c_in))  # acts on the edge feature (x_j - x_i, x_i)
+        _kaiming_uniform(self.weight)
+        self.gain = nn.Parameter(torch.ones(c_out)) if norm != "none" else None
+        self.bias = nn.Parameter(torch.zeros(c_out))
+        if norm == "batch":
+            self.register_buffer("running_mean", torch.zeros(c_out))
+            self.register_buffer("running_var", torch.ones(c_out))
+
+    def split_weights(self) -> torch.Tensor:
+        """(2 C_out, C_in): rows [W_d; W_c - W_d], applied per point before gathering."""
+        wd, wc = self.weight[:, : self.c_in], self.weight[:, self.c_in:]
+        return torch.cat([wd, wc - wd], 0)
+
+    def forward(self, x: torch.Tensor, gidx: torch.Tensor) -> torch.Tensor:
+        ab = torch.matmul(x, self.split_weights().t())
+        a, b = ab[..., : self.c_out], ab[..., self.c_out:]
+        if self.norm == "none":
+            mx, _ = gather_max_sum(a, gidx)
+            return F.leaky_relu(mx + b + self.bias, self.slope)
+        sign = torch.where(self.gain.detach() >= 0, 1.0, -1.0).to(a.dtype)
+        k = gidx.shape[-1]
+        if self.norm == "batch" and not self.training:
+            mxs, _ = gather_max_sum(a * sign, gidx)
+            sel = mxs * sign + b
+            y = (sel - self.running_mean) * torch.rsqrt(self.running_var + self.eps)
+            return F.leaky_relu(y * self.gain + self.bias, self.slope)
+        dims = (1, 2) if self.norm == "layer" else (0, 1)
+        # shift by detached means first (variance is shift-invariant; avoids cancellation in E[e^2] - E[e]^2)
+        sa = a.detach().mean(dims, keepdim=True)
+        sb = b.detach().mean(dims, keepdim=True)
+        a0, b0 = a - sa, b - sb
+        mxs, ss = gather_max_sum(a0 * sign, gidx)
+        sel = mxs * sign + b0  # max (gain >= 0) or min (gain < 0) over neighbours of the edge feature e - shift
+        s = ss * sign  # sum over neighbours of a0[idx]
+        deg = torch.bincount(gidx.reshape(-1), minlength=a.shape[0] * a.shape[1]).view(a.shape[0], a.shape[1], 1)
+        deg = deg.to(a.dtype)
+        sum_e = s + k * b0
+        sum_e2 = deg * a0 * a0 + 2.0 * b0 * s + k * b0 * b0
+        count = (a.shape[1] * k * a.shape[2]) if self.norm == "layer" else (a.shape[0] * a.shape[1] * k)
+        mean = sum_e.sum(dims, keepdim=True) / count
+        var = (sum_e2.sum(dims, keepdim=True) / count - mean * mean).clamp_min(0.0)
+        if self.norm == "batch":
+            with torch.no_grad():
+                m = self.momentum
+                unbiased = var.reshape(-1) * (count / max(count - 1, 1))
+                self.running_mean.mul_(1 - m).add_(m * (mean + sa + sb).reshape(-1))
+                self.running_var.mul_(1 - m).add_(m * unbiased)
+        y = (sel - mean) * torch.rsqrt(var + self.eps)
+        return F.leaky_relu(y * self.gain + self.bias, self.slope)
+
+
+class PointNorm(nn.Module):
+    """Normalisation of per-point features (B, N, C): LayerNorm per sample over (N, C), or BatchNorm per channel."""
+
+    def __init__(self, c: int, norm: str = "layer", eps: float = 1e-5):
+        super().__init__()
+        self.norm, self.eps = norm, eps
+        if norm == "batch":
+            self.bn = nn.BatchNorm1d(c, eps=eps)
+        elif norm == "layer":
+            self.gain = nn.Parameter(torch.ones(c))
+            self.bias = nn.Parameter(torch.zeros(c))
+        elif norm == "none":
+            self.bias = nn.Parameter(torch.zeros(c))
+        else:
+            raise ValueError(f"unknown norm {norm!r}; expected one of {', '.join(NORMS)}")
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        if self.norm == "batch":
+            return self.bn(h.reshape(-1, h.shape[-1])).view_as(h)
+        if self.norm == "layer":
+            return F.layer_norm(h, h.shape[-2:], eps=self.eps) * self.gain + self.bias
+        return h + self.bias
+
+
+class VectorNorm(nn.Module):
+    """Normalisation of global feature vectors (B, C): LayerNorm over C, or BatchNorm1d."""
+
+    def __init__(self, c: int, norm: str = "layer", eps: float = 1e-5):
+        super().__init__()
+        if norm == "batch":
+            self.f: nn.Module = nn.BatchNorm1d(c, eps=eps)
+        elif norm == "layer":
+            self.f = nn.LayerNorm(c, eps=eps)
+        elif norm == "none":
+            self.f = nn.Identity()
+        else:
+            raise ValueError(f"unknown norm {norm!r}; expected one of {', '.join(NORMS)}")
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.f(h)
+
+
+class PointLayer(nn.Module):
+    """Shared per-point linear layer + norm + LeakyReLU (a 1x1 convolution): (B, N, C_in) -> (B, N, C_out)."""
+
+    def __init__(self, c_in: int, c_out: int, norm: str = "layer", slope: float = 0.2):
+        super().__init__()
+        self.lin = nn.Linear(c_in, c_out, bias=False)
+        self.norm = PointNorm(c_out, norm)
+        self.slope = slope
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.leaky_relu(self.norm(self.lin(x)), self.slope)
+
+
+class TransformNet(nn.Module):
+    """DGCNN's spatial-transform block: a 3x3 matrix (B, 3, 3) from the xyz points, initialised to identity.
+
+    EdgeConv(3 -> 64) on the xyz graph, per-point 128 and 1024, max-pool, FC 512 and 256, linear to 9. (The
+    original applies its 128-wide layer per edge before the max; here it runs per point after the max, 20x less work.)
+    """
+
+    def __init__(self, norm: str = "layer", slope: float = 0.2):
+        super().__init__()
+        self.edge = EdgeConv(3, 64, norm, slope)
+        self.conv2 = PointLayer(64, 128, norm, slope)
+        self.conv3 = PointLayer(128, 1024, norm, slope)
+        self.fc1 = nn.Linear(1024, 512, bias=False)
+        self.n1 = VectorNorm(512, norm)
+        self.fc2 = nn.Linear(512, 256, bias=False)
+        self.n2 = VectorNorm(256, norm)
+        self.out = nn.Linear(256, 9)
+        nn.init.zeros_(self.out.weight)
+        with torch.no_grad():
+            self.out.bias.copy_(torch.eye(3).reshape(-1))
+        self.slope = slope
+
+    def forward(self, xyz: torch.Tensor, gidx: torch.Tensor) -> torch.Tensor:
+        h = self.conv3(self.conv2(self.edge(xyz, gidx))).amax(dim=1)
+        h = F.leaky_relu(self.n1(self.fc1(h)), self.slope)
+        h = F.leaky_relu(self.n2(self.fc2(h)), self.slope)
+        return self.out(h).view(-1, 3, 3)
+
+
+@dataclass
+class DGCNNConfig:
+    """Architecture of the DGCNN backbone and head (the output has `out_dims` numbers per sample)."""
+
+    k: int = 20
+    widths: tuple[int, ...] = (64, 64, 128, 256)
+    emb_dims: int = 1024
+    mlp: tuple[int, ...] = (512, 256)
+    dropout: float = 0.5
+    norm: str = "layer"
+    transform: bool = True
+    use_color: bool = True
+    knn_first: str = "xyz"  # "xyz": first graph on coordinates; "all": on every input channel (official code)
+    slope: float = 0.2
+
+    def __post_init__(self) -> None:
+        self.widths = tuple(int(w) for w in self.widths)
+        self.mlp = tuple(int(w) for w in self.mlp)
+        if self.norm not in NORMS:
+            raise ValueError(f"unknown norm {self.norm!r}; expected one of {', '.join(NORMS)}")
+        if self.knn_first not in ("xyz", "all"):
+            raise ValueError(f"knn_first must be 'xyz' or 'all', got {self.knn_first!r}")
+        if not self.widths or self.k < 1:
+            raise ValueError("need at least one EdgeConv layer and k >= 1")
+
+
+class DGCNN(nn.Module):
+    """Points (B, N, 3) + colours (B, N, 3) -> (B, out_dims): EdgeConv stack, 1-D conv to emb_dims, max+avg pool, MLP."""
+
+    def __init__(self, config: DGCNNConfig, out_dims: int):
+        super().__init__()
+        self.config = config
+        c = config
+        self.transform = TransformNet(c.norm, c.slope) if c.transform else None
+        c_in = 6 if c.use_color else 3
+        layers = []
+        for w in c.widths:
+            layers.append(EdgeConv(c_in, w, c.norm, c.slope))
+            c_in = w
+        self.edges = nn.ModuleList(layers)
+        self.emb = PointLayer(sum(c.widths), c.emb_dims, c.norm, c.slope)
+        dims = [2 * c.emb_dims, *c.mlp]
+        self.fcs = nn.ModuleList(nn.Linear(dims[i], dims[i + 1], bias=(i > 0)) for i in range(len(c.mlp)))
+        self.fc_norms = nn.ModuleList(VectorNorm(d, c.norm) for d in c.mlp)
+        self.head = nn.Linear(dims[-1], out_dims)
+
+    @property
+    def dropout_width(self) -> int:
+        """Numbers of dropout noise per sample (the MLP widths summed)."""
+        return int(sum(self.config.mlp))
+
+    def forward(self, xyz: torch.Tensor, rgb: torch.Tensor | None = None,
+                dropout_noise: torch.Tensor | None = None) -> torch.Tensor:
+        """xyz (B, N, 3) normalised, rgb (B, N, 3) in [0, 1]; dropout_noise (B, sum(mlp)) uniform [0, 1) or None."""
+        c = self.config
+        if self.transform is not None:
+            xyz = torch.bmm(xyz, self.transform(xyz, global_index(knn(xyz, c.k))))
+        x = torch.cat([xyz, rgb], -1) if c.use_color else xyz
+        gidx0 = global_index(knn(xyz if c.knn_first == "xyz" else x, c.k))
+        feats = []
+        gidx = gidx0
+        for i, layer in enumerate(self.edges):
+            if i > 0:
+                gidx = global_index(knn(x, c.k))
+            x = layer(x, gidx)
+            feats.append(x)
+        h = self.emb(torch.cat(feats, -1))
+        h = torch.cat([h.amax(dim=1), h.mean(dim=1)], -1)
+        offset = 0
+        for fc, nrm in zip(self.fcs, self.fc_norms):
+            h = F.leaky_relu(nrm(fc(h)), c.slope)
+            width = h.shape[-1]
+            if self.training and c.dropout > 0:
+                if dropout_noise is not None:
+                    keep = (dropout_noise[:, offset: offset + width] >= c.dropout).to(h.dtype)
+                    h = h * keep / (1.0 - c.dropout)
+                else:
+                    h = F.dropout(h, c.dropout, training=True)
+            offset += width
+        return self.head(h)

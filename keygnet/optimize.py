@@ -1,0 +1,197 @@
+"""Direct optimisation: the KeyGNet loss minimised over each object's keypoint coordinates, no network.
+
+For every object, the keypoints (K, 3) are parametrised exactly as the network's output (the same bound,
+keygnet.model.keygnet.keypoints_from_raw) and the same per-segment loss (keygnet.train.loss.keygnet_loss, with the
+alpha/beta of the schedule's final phase, so a dispersion weight means the same here as at the end of training) is
+averaged over the object's training segments and minimised by Adam, full batch, deterministic. All objects and all
+starts are optimised together in one vectorised problem; per object the start with the lowest final loss is kept.
+
+Starts: "fps" (PVNet FPS keypoints), "bbox" (model-box corners; for 3 keypoints the 3 corners of minimum vote
+distance), "random" (`random_starts` sets uniform in the bound ball, seeded). This is the baseline the paper never
+ran: a network is not needed to find one keypoint set per object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .errors import ConfigError
+from .model.keygnet import ObjectFrames, keypoints_from_raw, raw_from_keypoints
+from .segments import SegmentSet
+from .train.loss import LossConfig, keygnet_loss
+
+INITS: tuple[str, ...] = ("fps", "bbox", "random")
+
+
+@dataclass
+class OptimizeConfig:
+    """Settings of the direct optimiser (lengths in mm; the loss settings are the training ones)."""
+
+    num_keypoints: int = 3
+    loss: LossConfig = field(default_factory=LossConfig)
+    inits: tuple[str, ...] = INITS
+    random_starts: int = 4
+    steps: int = 300
+    lr: float = 0.05
+    alpha: float = 0.3  # the schedule's final phase
+    beta: float = 0.7
+    bound: str = "sphere"
+    bound_radius: float = 2.0
+    max_segments: int = 128  # per object (seeded subset)
+    points: int = 256  # per segment (seeded subset)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.inits = tuple(self.inits)
+        bad = [i for i in self.inits if i not in INITS]
+        if bad or not self.inits:
+            raise ConfigError(f"unknown starts {bad}; expected some of {', '.join(INITS)}")
+        if self.num_keypoints < 3:
+            raise ConfigError("at least 3 keypoints are needed to recover a pose")
+        if self.steps < 0 or self.lr <= 0:
+            raise ConfigError("steps must be >= 0 and lr > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class OptimizeResult:
+    """Best keypoints per object (K, 3) mm, which start won, and the final losses of every start."""
+
+    keypoints: dict[int, np.ndarray]
+    chosen: dict[int, str]
+    losses: dict[int, dict[str, float]]
+    history: list[float]
+
+
+def initial_sets(ds, obj_ids: Sequence[int], config: OptimizeConfig, segments: SegmentSet | None,
+                 frames: ObjectFrames) -> dict[str, dict[int, np.ndarray]]:
+    """Starting keypoints {start name: {obj_id: (K, 3) mm}} (see the module docstring)."""
+    from .keypoints.heuristics import make_bbox_set, make_fps_set
+
+    k = config.num_keypoints
+    out: dict[str, dict[int, np.ndarray]] = {}
+    if "fps" in config.inits:
+        out["fps"] = dict(make_fps_set(ds, k, list(obj_ids), seed=config.seed).keypoints)
+    if "bbox" in config.inits:
+        if k < 8 and segments is not None:
+            kp = make_bbox_set(ds, k, list(obj_ids), select="min", segments=segments,
+                               vote_type=config.loss.vote_type, max_segments=config.max_segments,
+                               points=config.points, seed=config.seed)
+        else:
+            kp = make_bbox_set(ds, min(k, 8), list(obj_ids))
+        sets = dict(kp.keypoints)
+        if k > 8:  # pad with FPS keypoints
+            fps = make_fps_set(ds, k - 8, list(obj_ids), seed=config.seed).keypoints
+            sets = {o: np.vstack([sets[o], fps[o]]) for o in sets}
+        out["bbox"] = sets
+    if "random" in config.inits:
+        rng = np.random.default_rng([config.seed, 7])
+        rows = frames.index(obj_ids)
+        for s in range(config.random_starts):
+            sets = {}
+            for o, r in zip(obj_ids, rows):
+                v = rng.normal(size=(k, 3))
+                v /= np.linalg.norm(v, axis=1, keepdims=True)
+                rad = rng.random((k, 1)) ** (1 / 3)
+                radius = config.bound_radius * frames.half_diagonals[r] if config.bound == "sphere" \
+                    else frames.diameters[r] / 2
+                sets[o] = frames.centers[r] + 0.9 * radius * rad * v
+            out[f"random{s}"] = sets
+    return out
+
+
+def _subset(seg: SegmentSet, max_segments: int, points: int, seed: int) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng([seed, 3])
+    idx = np.arange(len(seg)) if len(seg) <= max_segments else np.sort(rng.choice(len(seg), max_segments, False))
+    n = seg.num_points
+    pi = np.arange(n) if n <= points else np.sort(rng.choice(n, points, False))
+    return (seg.points[idx][:, pi], seg.R_m2c[idx], seg.t_m2c[idx], seg.K[idx])
+
+
+def optimize_keypoints(ds, segments: SegmentSet, config: OptimizeConfig, obj_ids: Sequence[int] | None = None,
+                       device: str = "cpu", progress: bool = False) -> OptimizeResult:
+    """Minimise the loss over each object's keypoints on its segments (see the module docstring)."""
+    from tqdm import tqdm
+
+    dev = torch.device(device)
+    frames = ObjectFrames.from_models_info(ds.models_info)
+    have = set(segments.object_ids)
+    ids = [int(o) for o in (obj_ids if obj_ids is not None else ds.obj_ids) if int(o) in have]
+    if not ids:
+        raise ConfigError("no object has segments to optimise its keypoints on")
+    starts = initial_sets(ds, ids, config, segments, frames)
+    names = list(starts)
+    n_obj, n_st, k = len(ids), len(names), config.num_keypoints
+    rows = frames.index(ids)
+    centers = torch.as_tensor(frames.centers[rows], dtype=torch.float32, device=dev)
+    radii = torch.as_tensor(config.bound_radius * frames.half_diagonals[rows], dtype=torch.float32, device=dev)
+    scale = frames.dataset_scale
+    init = np.stack([np.stack([np.asarray(starts[s][o], float)[:k] for o in ids]) for s in names])  # (S, O, K, 3)
+    c_rep, r_rep = centers.repeat(n_st, 1), radii.repeat(n_st)
+    raw0 = raw_from_keypoints(torch.as_tensor(init, dtype=torch.float32, device=dev).view(-1, k, 3), config.bound,
+                              c_rep, r_rep, scale)
+    raw = raw0.clone().requires_grad_(True)  # (S*O, K, 3), start-major
+
+    pts, Rs, ts, Ks, owner = [], [], [], [], []
+    for j, o in enumerate(ids):
+        p, R, t, K = _subset(segments.of_object(o), config.max_segments, config.points, config.seed)
+        pts.append(p)
+        Rs.append(R)
+        ts.append(t)
+        Ks.append(K)
+        owner.append(np.full(len(p), j))
+    f = lambda a: torch.as_tensor(np.concatenate(a), dtype=torch.float32, device=dev)  # noqa: E731
+    P, R, T, KK = f(pts), f(Rs), f(ts), f(Ks)
+    own = torch.as_tensor(np.concatenate(owner), device=dev)
+    m = len(own)
+    diam = torch.as_tensor(frames.diameters[rows], dtype=torch.float32, device=dev)
+    unit_obj = diam / 2 if config.loss.units == "object" else torch.full_like(diam, scale)
+    counts = torch.bincount(own, minlength=n_obj).to(torch.float32)
+    # every (start, segment) pair: segment s of object own[s] under start st -> problem row st * O + own[s]
+    prob = (torch.arange(n_st, device=dev)[:, None] * n_obj + own[None, :]).reshape(-1)
+    seg_of = torch.arange(m, device=dev).repeat(n_st)
+    needs_pose = config.loss.vote_type == "vector"
+    # the "votes" penalty has no gradient and the "input" one needs a network: neither has a role here
+    loss_cfg = LossConfig(**{**config.loss.to_dict(), "gp_lambda": 0.0})
+
+    def losses(raw_t: torch.Tensor) -> torch.Tensor:
+        kps = keypoints_from_raw(raw_t, config.bound, c_rep, r_rep, scale)  # (S*O, K, 3)
+        terms = keygnet_loss(kps[prob], P[seg_of], unit_obj[own][seg_of], diam[own][seg_of], loss_cfg,
+                             config.alpha, config.beta, R[seg_of] if needs_pose else None,
+                             T[seg_of] if needs_pose else None, KK[seg_of] if needs_pose else None)
+        per = torch.zeros(n_st * n_obj, device=dev).index_add(0, prob, terms.per_segment)
+        return per / counts.repeat(n_st)
+
+    opt = torch.optim.Adam([raw], lr=config.lr)
+    history = []
+    for _ in tqdm(range(config.steps), desc="optimize", unit="step", disable=not progress):
+        opt.zero_grad(set_to_none=True)
+        per = losses(raw)
+        per.sum().backward()
+        opt.step()
+        history.append(float(per.detach().mean()))
+    with torch.no_grad():
+        final = losses(raw).view(n_st, n_obj).cpu().numpy()
+        kps = keypoints_from_raw(raw, config.bound, c_rep, r_rep, scale).view(n_st, n_obj, k, 3).double().cpu().numpy()
+    best = final.argmin(0)
+    out = {o: kps[best[j], j] for j, o in enumerate(ids)}
+    chosen = {o: names[best[j]] for j, o in enumerate(ids)}
+    loss_table = {o: {names[s]: float(final[s, j]) for s in range(n_st)} for j, o in enumerate(ids)}
+    return OptimizeResult(out, chosen, loss_table, history)
+
+
+def optimized_keypoint_set(ds, result: OptimizeResult, config: OptimizeConfig):
+    """The result as a KeypointSet (method "optimize")."""
+    from .keypoints.io import KeypointSet
+
+    params = config.to_dict()
+    params["chosen_start"] = {str(o): s for o, s in result.chosen.items()}
+    params["final_loss"] = {str(o): v for o, v in result.losses.items()}
+    return KeypointSet(result.keypoints, method="optimize", vote_type=config.loss.vote_type, seed=config.seed,
+                       dataset=str(ds.root), params=params)

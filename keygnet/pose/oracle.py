@@ -1,0 +1,119 @@
+"""Oracle votes: GT votes plus noise that grows with the voter-keypoint distance, plus outliers (seeded).
+
+The oracle replaces the regression network for fast studies of keypoints and voting. Noise model (the same for
+the three schemes, so that their numbers compare): each voter i votes exactly, but for a displaced keypoint
+k + e_i with e_i ~ N(0, sigma_i^2 I_3) and
+
+    sigma_i = noise_mm + noise_per_100mm * ||k - p_i|| / 100      (mm)
+
+so a keypoint far from the visible surface is voted for less precisely, as a regressor would. The vote is then
+the scheme's vote for the displaced keypoint: ||k + e_i - p_i|| (radial), k + e_i - p_i (offset), the unit
+image vector from p_i's pixel to the pixel of k + e_i (vector). A fraction `outlier_fraction` of the voters
+(per segment and keypoint) gets a random vote instead: a radius uniform in [0, 2 max radius], an offset to a
+point uniform in the box of the segment grown by the largest voter-keypoint distance, a uniformly random
+direction. With all three parameters 0 the votes are the exact GT votes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from ..segments import SegmentSet
+from .targets import check_scheme, gt_keypoints_camera, gt_votes, segment_points_camera
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    """Oracle noise: sigma = noise_mm + noise_per_100mm x distance / 100 mm; outlier_fraction in [0, 1); seed."""
+
+    noise_mm: float = 0.0
+    noise_per_100mm: float = 0.0
+    outlier_fraction: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.noise_mm < 0 or self.noise_per_100mm < 0:
+            raise ValueError("oracle noise must be >= 0")
+        if not 0.0 <= self.outlier_fraction < 1.0:
+            raise ValueError(f"outlier_fraction must be in [0, 1), got {self.outlier_fraction}")
+
+
+def noise_sigma(distances: np.ndarray, config: OracleConfig) -> np.ndarray:
+    """Per-vote displacement sigma (...) mm for voter-keypoint distances (...) mm."""
+    return config.noise_mm + config.noise_per_100mm * np.asarray(distances) / 100.0
+
+
+def noisy_votes(scheme: str, points_cam: np.ndarray, keypoints_cam: np.ndarray, K: np.ndarray | None,
+                config: OracleConfig, rng: np.random.Generator) -> np.ndarray:
+    """Oracle votes of one scheme for camera-frame points (S, N, 3) and keypoints (S, K, 3) mm (shapes as gt_votes)."""
+    check_scheme(scheme)
+    p = np.asarray(points_cam, np.float64)
+    k = np.asarray(keypoints_cam, np.float64)
+    S, N = p.shape[:2]
+    Kn = k.shape[1]
+    dist = np.linalg.norm(k[:, :, None, :] - p[:, None, :, :], axis=-1)  # (S, K, N)
+    if config.noise_mm > 0 or config.noise_per_100mm > 0:
+        sigma = noise_sigma(dist, config)
+        k_disp = k[:, :, None, :] + rng.standard_normal((S, Kn, N, 3)) * sigma[..., None]  # (S, K, N, 3)
+        votes = _votes_displaced(scheme, p, k_disp, K)
+    else:
+        votes = gt_votes(scheme, p, k, K)
+    if config.outlier_fraction > 0:
+        out = rng.random((S, Kn, N)) < config.outlier_fraction
+        if scheme == "radial":
+            rmax = dist.max(axis=-1, keepdims=True)
+            rand = rng.random((S, Kn, N)) * 2.0 * rmax
+        elif scheme == "offset":
+            lo = p.min(axis=1)[:, None, None, :] - dist.max(axis=(1, 2))[:, None, None, None]
+            hi = p.max(axis=1)[:, None, None, :] + dist.max(axis=(1, 2))[:, None, None, None]
+            target = lo + rng.random((S, Kn, N, 3)) * (hi - lo)
+            rand = target - p[:, None, :, :]
+        else:
+            ang = rng.random((S, Kn, N)) * 2.0 * np.pi
+            rand = np.stack([np.cos(ang), np.sin(ang)], -1)
+        votes = np.where(out[..., None] if votes.ndim == 4 else out, rand, votes)
+    return votes
+
+
+def _votes_displaced(scheme: str, p: np.ndarray, k_disp: np.ndarray, K: np.ndarray | None) -> np.ndarray:
+    """Votes of points (S, N, 3) for per-vote keypoints (S, K, N, 3)."""
+    off = k_disp - p[:, None, :, :]
+    if scheme == "radial":
+        return np.linalg.norm(off, axis=-1)
+    if scheme == "offset":
+        return off
+    if K is None:
+        raise ValueError("vector votes need the intrinsics K (S, 3, 3)")
+    from ..geometry import project
+
+    p_uv = project(p, K)  # (S, N, 2)
+    S, Kn, N, _ = k_disp.shape
+    k_uv = project(k_disp.reshape(S, Kn * N, 3), K).reshape(S, Kn, N, 2)
+    d = k_uv - p_uv[:, None, :, :]
+    return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+
+
+class OracleVotes:
+    """A vote source that reads the GT (never a network): `predict(segments, keypoints)` -> votes, seeded per call.
+
+    The votes of segment s use the generator seeded by (seed, scene_id, im_id, gt_id) of s, so a segment gets the
+    same votes whatever set or order it is predicted in.
+    """
+
+    def __init__(self, scheme: str, config: OracleConfig = OracleConfig()):
+        self.scheme = check_scheme(scheme)
+        self.config = config
+
+    def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray]) -> np.ndarray:
+        """Votes for every segment (S, K, N[, D]) from its GT pose and its object's model keypoints (K, 3) mm."""
+        pc = segment_points_camera(segments)
+        kc = gt_keypoints_camera(segments, keypoints)
+        parts = []
+        for s in range(len(segments)):
+            rng = np.random.default_rng([int(self.config.seed), int(segments.scene_ids[s]), int(segments.im_ids[s]),
+                                         int(segments.gt_ids[s])])
+            parts.append(noisy_votes(self.scheme, pc[s:s + 1], kc[s:s + 1], segments.K[s:s + 1], self.config, rng))
+        return np.concatenate(parts) if parts else np.zeros((0,))

@@ -1,0 +1,191 @@
+"""Segments -> votes (a regressor or the oracle) -> voted keypoints -> poses, keypoint errors and a BOP results CSV.
+
+Segmentation is taken as given: each segment is the visible surface of one GT instance (from the visible
+mask and the depth), in the camera frame. A segment cache stores its points in the object frame; the
+camera-frame points (the measurement) are restored with the GT pose, and nothing else of the GT reaches the
+estimator (the oracle vote source reads the GT on purpose).
+
+Pose from the voted keypoints: Kabsch/Horn (proper rotation) on the 3D keypoints for radial and offset votes,
+PnP (EPnP + Levenberg-Marquardt, or RANSAC) on the 2D keypoints for vector votes.
+
+Keypoint error: radial/offset, the distance (mm) between each voted keypoint and the GT-posed keypoint; vector,
+the pixel distance (kp_err_px) and, in mm, the distance between the GT-posed keypoint and the voted pixel's ray
+point at the GT keypoint's depth (the lateral error at the keypoint).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Protocol
+
+import numpy as np
+
+from ..metrics.results import PoseEstimate, write_results
+from ..segments import SegmentSet
+from .fitting import PnPConfig, kabsch, solve_pnp
+from .targets import (check_scheme, gt_keypoints_camera, segment_points_camera, stack_keypoints, voter_pixels)
+from .voting import VotedKeypoints, VotingConfig, vote_offset, vote_radial, vote_vector
+
+
+class VoteSource(Protocol):
+    """Anything that predicts per-point votes of one scheme: a trained regressor or the oracle."""
+
+    scheme: str
+
+    def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray]) -> np.ndarray:
+        """Votes (S, K, N) radial mm, (S, K, N, 3) offset mm, (S, K, N, 2) vector unit, camera frame."""
+        ...
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """How votes become poses: the scheme, its voting settings, PnP settings, and the radial mirror tie-break."""
+
+    scheme: str = "offset"
+    voting: VotingConfig = VotingConfig()
+    pnp: PnPConfig = PnPConfig()
+    surface_check: bool = True  # radial: break mirror ties by the segment's fit to the posed model (model points)
+
+    def __post_init__(self) -> None:
+        check_scheme(self.scheme)
+
+
+def vote_keypoints(scheme: str, points_cam: np.ndarray, votes: np.ndarray, K: np.ndarray,
+                   model_keypoints: np.ndarray, voting: VotingConfig = VotingConfig(),
+                   model_points: np.ndarray | None = None) -> VotedKeypoints:
+    """Vote the keypoints of one segment: points (N, 3) camera mm, votes (K, N[, D]), K (3, 3), model keypoints (K, 3)."""
+    if scheme == "radial":
+        return vote_radial(points_cam, votes, model_keypoints, voting.radial, model_points)
+    if scheme == "offset":
+        return vote_offset(points_cam, votes, voting.offset)
+    if scheme == "vector":
+        return vote_vector(voter_pixels(points_cam, K), votes, voting.vector)
+    raise ValueError(f"unknown voting scheme {scheme!r}")
+
+
+def fit_pose(scheme: str, voted: np.ndarray, model_keypoints: np.ndarray, K: np.ndarray,
+             pnp: PnPConfig = PnPConfig()) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Pose (R, t mm, ok) from voted keypoints (K, 3) mm or (K, 2) px and model keypoints (K, 3) mm."""
+    voted = np.asarray(voted, np.float64)
+    good = np.all(np.isfinite(voted), axis=1)
+    if scheme == "vector":
+        return solve_pnp(model_keypoints[good], voted[good], K, pnp)
+    if good.sum() < 3:
+        return np.eye(3), np.zeros(3), False
+    R, t = kabsch(model_keypoints[good], voted[good])
+    return R, t, True
+
+
+def keypoint_errors(scheme: str, voted: np.ndarray, gt_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-keypoint error (K,) mm and (K,) px (NaN px for 3D schemes) of voted keypoints against GT (K, 3) camera mm."""
+    from ..geometry import project
+
+    if scheme == "vector":
+        gt_px = project(gt_cam, K)
+        err_px = np.linalg.norm(voted - gt_px, axis=-1)
+        z = gt_cam[:, 2]
+        ray = np.concatenate([voted, np.ones((len(voted), 1))], 1) @ np.linalg.inv(K).T
+        err_mm = np.linalg.norm(ray * z[:, None] - gt_cam, axis=-1)
+        return err_mm, err_px
+    return np.linalg.norm(voted - gt_cam, axis=-1), np.full(len(voted), np.nan)
+
+
+@dataclass
+class PoseResults:
+    """Poses of S segments (model -> camera, mm) with voted keypoints and their errors, and timings (s)."""
+
+    scheme: str
+    scene_ids: np.ndarray  # (S,)
+    im_ids: np.ndarray
+    obj_ids: np.ndarray
+    gt_ids: np.ndarray
+    R: np.ndarray  # (S, 3, 3)
+    t: np.ndarray  # (S, 3) mm
+    ok: np.ndarray  # (S,) bool: a pose was found
+    score: np.ndarray  # (S,) mean voter support of the keypoints in [0, 1]
+    keypoints_voted: np.ndarray  # (S, K, 3) mm or (S, K, 2) px
+    keypoints_gt: np.ndarray  # (S, K, 3) mm camera frame
+    kp_err_mm: np.ndarray  # (S, K)
+    kp_err_px: np.ndarray  # (S, K), NaN for radial/offset
+    predict_s: np.ndarray  # (S,) vote prediction time (the network's share, or the oracle's)
+    vote_s: np.ndarray  # (S,) voting + fitting time
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(len(self.obj_ids))
+
+    def image_times(self) -> np.ndarray:
+        """Time (S,) s of each segment's image: the sum over the image's segments (BOP wants one time per image)."""
+        total = self.predict_s + self.vote_s
+        key = self.scene_ids.astype(np.int64) * 1_000_000 + self.im_ids.astype(np.int64)
+        out = np.zeros(len(self))
+        for k in np.unique(key):
+            m = key == k
+            out[m] = total[m].sum()
+        return out
+
+    def estimates(self) -> list[PoseEstimate]:
+        """BOP estimates (keygnet.metrics.results.PoseEstimate) of the segments with a pose; time per image (s)."""
+        times = self.image_times()
+        return [PoseEstimate(int(self.scene_ids[i]), int(self.im_ids[i]), int(self.obj_ids[i]), float(self.score[i]),
+                             self.R[i].copy(), self.t[i].copy(), float(times[i])) for i in range(len(self)) if self.ok[i]]
+
+    def write_bop_csv(self, path: str | Path) -> Path:
+        """Write the poses as a BOP results CSV (scene_id,im_id,obj_id,score,R,t,time) with keygnet.metrics.results."""
+        return write_results(path, self.estimates())
+
+    def summary(self) -> dict[str, float]:
+        """Mean keypoint error (mm, px), fraction of segments with a pose, mean time per segment (s)."""
+        return {"segments": float(len(self)), "ok": float(np.mean(self.ok)) if len(self) else float("nan"),
+                "kp_err_mm": float(np.nanmean(self.kp_err_mm)) if self.kp_err_mm.size else float("nan"),
+                "kp_err_px": float(np.nanmean(self.kp_err_px)) if np.isfinite(self.kp_err_px).any() else float("nan"),
+                "predict_s": float(np.mean(self.predict_s)) if len(self) else float("nan"),
+                "vote_s": float(np.mean(self.vote_s)) if len(self) else float("nan")}
+
+
+def estimate_poses(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], source: VoteSource,
+                   config: PipelineConfig = PipelineConfig(), model_points: Mapping[int, np.ndarray] | None = None,
+                   progress: bool = False) -> PoseResults:
+    """Poses of every segment from the votes of `source` (regressor or oracle) for the model keypoints (K, 3) mm per object.
+
+    keypoints must be the ones `source` votes for (with the centre where the anchor adds it: `scheme_keypoints`).
+    model_points {obj_id: (V, 3) mm} enable the radial mirror tie-break by surface fit (config.surface_check).
+    """
+    scheme = config.scheme
+    if getattr(source, "scheme", scheme) != scheme:
+        raise ValueError(f"the vote source predicts {source.scheme!r} votes but the pipeline votes {scheme!r}")
+    S = len(segments)
+    t0 = time.perf_counter()
+    votes = source.predict(segments, keypoints)
+    predict_each = (time.perf_counter() - t0) / max(S, 1)
+    pts = segment_points_camera(segments)
+    kp_model = stack_keypoints(keypoints, segments.obj_ids)
+    kp_gt = gt_keypoints_camera(segments, keypoints)
+    Kn = kp_model.shape[1] if S else 0
+    D = 2 if scheme == "vector" else 3
+    R = np.repeat(np.eye(3)[None], S, 0)
+    t = np.zeros((S, 3))
+    ok = np.zeros(S, bool)
+    score = np.zeros(S)
+    voted = np.full((S, Kn, D), np.nan)
+    err_mm = np.full((S, Kn), np.nan)
+    err_px = np.full((S, Kn), np.nan)
+    vote_s = np.zeros(S)
+    from tqdm import tqdm
+
+    for s in tqdm(range(S), desc=f"voting {scheme}", unit="seg", disable=not progress):
+        t1 = time.perf_counter()
+        mp = None
+        if scheme == "radial" and config.surface_check and model_points is not None:
+            mp = model_points.get(int(segments.obj_ids[s]))
+        vk = vote_keypoints(scheme, pts[s], votes[s], segments.K[s], kp_model[s], config.voting, mp)
+        R[s], t[s], ok[s] = fit_pose(scheme, vk.keypoints, kp_model[s], segments.K[s], config.pnp)
+        vote_s[s] = time.perf_counter() - t1
+        voted[s] = vk.keypoints
+        score[s] = float(np.mean(vk.support))
+        err_mm[s], err_px[s] = keypoint_errors(scheme, vk.keypoints, kp_gt[s], segments.K[s])
+    return PoseResults(scheme, segments.scene_ids.copy(), segments.im_ids.copy(), segments.obj_ids.copy(),
+                       segments.gt_ids.copy(), R, t, ok, score, voted, kp_gt, err_mm, err_px,
+                       np.full(S, predict_each), vote_s, meta={"config": repr(config)})

@@ -1,0 +1,345 @@
+"""Visible-surface segments: coloured point clouds of each GT instance, in mm in the object frame, and their cache.
+
+For every GT instance with enough visible pixels that have valid depth, the pixels of its visible mask are
+back-projected through pixel centres with K, moved into the object frame with the GT pose, coloured from the
+RGB image, cleaned of outliers (points outside the model's bounding box grown by a margin in mm, and points with
+too few neighbours within a radius in mm), and resampled to a fixed count (never zero-padded).
+
+The cache is one .npz (see SegmentSet.save). Extraction works scene by scene; each finished scene is written
+atomically beside the output (`OUT.parts/`), so an interrupted run resumes without redoing finished scenes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import version_string
+from .bop.dataset import BopDataset, ImageRecord
+from .errors import DataError
+from .fileio import atomic_path, save_npz_atomic
+from .geometry import backproject, inverse_transform_points, transform_points
+
+_ARRAY_FIELDS = ("points", "colors", "obj_ids", "scene_ids", "im_ids", "gt_ids", "R_m2c", "t_m2c", "K",
+                 "n_visible", "visib_fract")
+
+
+@dataclass
+class SegmentSet:
+    """S segments of N points: object-frame xyz (S, N, 3) mm, rgb (S, N, 3) in [0, 1], and where they came from."""
+
+    points: np.ndarray  # (S, N, 3) float32 mm, object frame
+    colors: np.ndarray  # (S, N, 3) float32 in [0, 1]
+    obj_ids: np.ndarray  # (S,) int32
+    scene_ids: np.ndarray  # (S,) int32
+    im_ids: np.ndarray  # (S,) int32
+    gt_ids: np.ndarray  # (S,) int32
+    R_m2c: np.ndarray  # (S, 3, 3) float64
+    t_m2c: np.ndarray  # (S, 3) float64 mm
+    K: np.ndarray  # (S, 3, 3) float64
+    n_visible: np.ndarray  # (S,) int32: visible pixels with valid depth before resampling
+    visib_fract: np.ndarray  # (S,) float32: visible fraction of the silhouette (-1 when unknown)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def num_points(self) -> int:
+        """Points per segment N."""
+        return int(self.points.shape[1]) if self.points.ndim == 3 else 0
+
+    @property
+    def object_ids(self) -> list[int]:
+        """Distinct object ids present, sorted."""
+        return sorted(int(i) for i in np.unique(self.obj_ids))
+
+    def subset(self, index: np.ndarray | Sequence[int]) -> SegmentSet:
+        """The segments at `index` (indices or a boolean mask)."""
+        index = np.asarray(index)
+        return SegmentSet(**{f: getattr(self, f)[index] for f in _ARRAY_FIELDS}, meta=dict(self.meta))
+
+    def of_object(self, obj_id: int) -> SegmentSet:
+        """The segments of one object."""
+        return self.subset(self.obj_ids == int(obj_id))
+
+    def points_camera(self) -> np.ndarray:
+        """Segment points in the camera frame (S, N, 3) mm: R_m2c p + t_m2c."""
+        return transform_points(self.points.astype(np.float64), self.R_m2c, self.t_m2c).astype(np.float32)
+
+    def split(self, val_fraction: float, seed: int = 0) -> tuple[SegmentSet, SegmentSet]:
+        """Train/validation split, stratified by object (each object keeps >= 1 training segment); seeded."""
+        rng = np.random.default_rng(seed)
+        val = np.zeros(len(self), dtype=bool)
+        for obj_id in self.object_ids:
+            idx = np.flatnonzero(self.obj_ids == obj_id)
+            n_val = int(round(val_fraction * len(idx)))
+            n_val = min(n_val, len(idx) - 1)
+            if n_val > 0:
+                val[rng.choice(idx, size=n_val, replace=False)] = True
+        return self.subset(~val), self.subset(val)
+
+    @staticmethod
+    def concatenate(sets: Sequence[SegmentSet], meta: dict[str, Any] | None = None) -> SegmentSet:
+        """Concatenate segment sets with the same number of points."""
+        sets = [s for s in sets if len(s)]
+        if not sets:
+            return empty_segments(0, meta)
+        return SegmentSet(**{f: np.concatenate([getattr(s, f) for s in sets]) for f in _ARRAY_FIELDS},
+                          meta=dict(meta if meta is not None else sets[0].meta))
+
+    def save(self, path: str | Path) -> Path:
+        """Write the cache as one .npz, atomically (meta as a JSON string)."""
+        arrays = {f: getattr(self, f) for f in _ARRAY_FIELDS}
+        return save_npz_atomic(path, **arrays, meta=np.array(json.dumps(self.meta)))
+
+    @classmethod
+    def load(cls, path: str | Path) -> SegmentSet:
+        """Read and validate a segment cache."""
+        path = Path(path)
+        if not path.is_file():
+            raise DataError(path, "segment cache not found (make one with `keygnet segments DATASET --split ... --out ...`)")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                missing = [f for f in _ARRAY_FIELDS if f not in z.files]
+                if missing:
+                    raise DataError(path, f"not a segment cache: missing arrays {missing}")
+                arrays = {f: z[f] for f in _ARRAY_FIELDS}
+                meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+        except (OSError, ValueError) as exc:
+            raise DataError(path, f"cannot read segment cache: {exc}") from None
+        s = arrays["points"].shape
+        if len(s) != 3 or s[2] != 3:
+            raise DataError(path, f"'points' must have shape (S, N, 3), found {s}")
+        for f in _ARRAY_FIELDS:
+            if arrays[f].shape[0] != s[0]:
+                raise DataError(path, f"'{f}' has {arrays[f].shape[0]} rows but 'points' has {s[0]}")
+        if not np.all(np.isfinite(arrays["points"])):
+            raise DataError(path, "'points' contains NaN or infinite values")
+        return cls(**arrays, meta=meta)
+
+
+def empty_segments(num_points: int, meta: dict[str, Any] | None = None) -> SegmentSet:
+    """A segment set with no segments."""
+    z = lambda *shape, dt=np.float32: np.zeros((0, *shape), dt)  # noqa: E731
+    return SegmentSet(z(num_points, 3), z(num_points, 3), z(dt=np.int32), z(dt=np.int32), z(dt=np.int32),
+                      z(dt=np.int32), z(3, 3, dt=np.float64), z(3, dt=np.float64), z(3, 3, dt=np.float64),
+                      z(dt=np.int32), z(), meta=dict(meta or {}))
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    """How segments are extracted (lengths in mm)."""
+
+    num_points: int = 1024
+    min_visible: int = 100
+    bbox_margin_mm: float = 10.0
+    radius_mm: float = 10.0
+    min_neighbors: int = 4
+    seed: int = 0
+
+    def key(self) -> str:
+        """A short hash of the settings (parts written under other settings are not reused)."""
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+
+
+def remove_outliers(points_obj: np.ndarray, bbox_min: np.ndarray, bbox_max: np.ndarray, margin_mm: float,
+                    radius_mm: float, min_neighbors: int) -> np.ndarray:
+    """Keep mask (M,) of object-frame points (M, 3) mm: inside the model box grown by margin, with enough neighbours."""
+    keep = np.all((points_obj >= bbox_min - margin_mm) & (points_obj <= bbox_max + margin_mm), axis=1)
+    if min_neighbors > 0 and keep.sum() > min_neighbors:
+        idx = np.flatnonzero(keep)
+        tree = cKDTree(points_obj[idx])
+        counts = tree.query_ball_point(points_obj[idx], r=radius_mm, return_length=True)
+        keep[idx[counts <= min_neighbors]] = False  # the count includes the point itself
+    return keep
+
+
+def resample_indices(n_available: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n indices into n_available points: without replacement when possible, else all points plus random repeats."""
+    if n_available <= 0:
+        raise ValueError("cannot resample an empty point set")
+    if n_available >= n:
+        return rng.choice(n_available, size=n, replace=False)
+    extra = rng.choice(n_available, size=n - n_available, replace=True)
+    return rng.permutation(np.concatenate([np.arange(n_available), extra]))
+
+
+def instance_rng(seed: int, scene_id: int, im_id: int, gt_id: int) -> np.random.Generator:
+    """A generator that depends only on the seed and the instance (so any worker order gives the same bytes)."""
+    return np.random.default_rng([int(seed), int(scene_id), int(im_id), int(gt_id)])
+
+
+@dataclass
+class ImageSegments:
+    """The segments extracted from one image, and what was skipped (gt index -> reason)."""
+
+    segments: SegmentSet
+    skipped: dict[int, str]
+
+
+def extract_image(rec: ImageRecord, config: SegmentConfig, infos: dict[int, Any]) -> ImageSegments:
+    """Segments of every GT instance of one image with >= config.min_visible visible pixels with valid depth."""
+    depth = rec.depth()
+    rgb = None
+    rows: list[dict[str, Any]] = []
+    skipped: dict[int, str] = {}
+    for gi, gt in enumerate(rec.gts):
+        mask = rec.mask_visib(gi)
+        if mask.shape != depth.shape:
+            raise DataError(rec.mask_visib_path(gi), f"mask is {mask.shape[::-1]} but depth is {depth.shape[::-1]} (w x h)")
+        vs, us = np.nonzero(mask & (depth > 0))
+        if len(vs) < config.min_visible:
+            skipped[gi] = f"{len(vs)} visible pixels with depth < {config.min_visible}"
+            continue
+        info = infos[gt.obj_id]
+        pc = backproject(depth[vs, us], rec.K, us, vs)
+        po = inverse_transform_points(pc, gt.R, gt.t)
+        keep = remove_outliers(po, info.min_xyz, info.max_xyz, config.bbox_margin_mm, config.radius_mm,
+                               config.min_neighbors)
+        if keep.sum() < config.min_visible:
+            skipped[gi] = f"{int(keep.sum())} points left after outlier removal < {config.min_visible}"
+            continue
+        if rgb is None:
+            rgb = rec.rgb()
+            if rgb.shape[:2] != depth.shape:
+                raise DataError(rec.rgb_path(), f"colour image is {rgb.shape[1::-1]} but depth is {depth.shape[::-1]}")
+        po, cols = po[keep], rgb[vs[keep], us[keep]].astype(np.float32) / 255.0
+        sel = resample_indices(len(po), config.num_points, instance_rng(config.seed, rec.scene_id, rec.im_id, gi))
+        vf = rec.gt_infos[gi].visib_fract if rec.gt_infos is not None else -1.0
+        rows.append(dict(points=po[sel].astype(np.float32), colors=cols[sel], obj_id=gt.obj_id, gt_id=gi,
+                         R=gt.R, t=gt.t, n_visible=len(vs), visib_fract=vf))
+    n = len(rows)
+    seg = SegmentSet(
+        points=np.stack([r["points"] for r in rows]) if n else np.zeros((0, config.num_points, 3), np.float32),
+        colors=np.stack([r["colors"] for r in rows]) if n else np.zeros((0, config.num_points, 3), np.float32),
+        obj_ids=np.array([r["obj_id"] for r in rows], np.int32),
+        scene_ids=np.full(n, rec.scene_id, np.int32), im_ids=np.full(n, rec.im_id, np.int32),
+        gt_ids=np.array([r["gt_id"] for r in rows], np.int32),
+        R_m2c=np.array([r["R"] for r in rows], np.float64).reshape(n, 3, 3),
+        t_m2c=np.array([r["t"] for r in rows], np.float64).reshape(n, 3),
+        K=np.repeat(rec.K[None], n, axis=0), n_visible=np.array([r["n_visible"] for r in rows], np.int32),
+        visib_fract=np.array([r["visib_fract"] for r in rows], np.float32))
+    return ImageSegments(seg, skipped)
+
+
+def _scene_task(args: tuple[str, str, int, SegmentConfig, Path | None, int | None]) -> tuple[int, int, int, SegmentSet]:
+    """Worker: extract one scene (optionally writing its part file); returns (scene, images, skipped, segments)."""
+    root, split, scene_id, config, part_path, max_images = args
+    ds = BopDataset(root)
+    scene = ds.split(split).scene(scene_id)
+    infos = ds.models_info
+    sets, n_skipped = [], 0
+    im_ids = scene.im_ids if max_images is None else scene.im_ids[:max_images]
+    for im_id in im_ids:
+        res = extract_image(scene.image(im_id), config, infos)
+        sets.append(res.segments)
+        n_skipped += len(res.skipped)
+    seg = SegmentSet.concatenate(sets) if sets else empty_segments(config.num_points)
+    if part_path is not None:
+        seg.meta = {"config_key": config.key(), "images": len(im_ids), "skipped": n_skipped}
+        seg.save(part_path)
+    return scene_id, len(im_ids), n_skipped, seg
+
+
+def extract_segments(dataset_root: str | Path, split: str, config: SegmentConfig = SegmentConfig(),
+                     out: str | Path | None = None, workers: int = 1, scene_ids: Iterable[int] | None = None,
+                     max_images_per_scene: int | None = None, progress: bool = True) -> SegmentSet:
+    """Extract the segments of a split (all scenes, or scene_ids), in parallel worker processes.
+
+    With `out`, finished scenes are kept in `out.parts/` and reused by a rerun with the same settings; the merged
+    cache is written atomically to `out` and the parts are removed.
+    """
+    from tqdm import tqdm
+
+    ds = BopDataset(dataset_root)
+    sp = ds.split(split)
+    ids = sp.scene_ids if scene_ids is None else [int(s) for s in scene_ids]
+    if not ids:
+        raise DataError(sp.path, "split has no scene folders")
+    for sid in ids:  # fail early, in this process, on a scene without masks
+        scene = sp.scene(sid)
+        first = scene.image(scene.im_ids[0]) if scene.im_ids else None
+        if first is not None and first.gts and not first.has_masks(visib=True):
+            raise DataError(first.mask_visib_path(0).parent,
+                            f"visible masks missing; derive them with `keygnet masks {ds.root} --split {split}`")
+    parts_dir = None if out is None else Path(str(out) + ".parts")
+    done: dict[int, SegmentSet] = {}
+    todo = []
+    for sid in ids:
+        part = None if parts_dir is None else parts_dir / f"scene_{sid:06d}_{config.key()}.npz"
+        if part is not None and part.is_file():
+            try:
+                done[sid] = SegmentSet.load(part)
+                continue
+            except DataError:
+                part.unlink()  # a damaged part is redone
+        todo.append((str(ds.root), split, sid, config, part, max_images_per_scene))
+    if parts_dir is not None:
+        parts_dir.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(total=len(ids), initial=len(done), desc=f"segments {ds.name}/{split}", unit="scene",
+               disable=not progress)
+    if workers > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for sid, _, _, seg in pool.map(_scene_task, todo):
+                done[sid] = seg
+                bar.update(1)
+    else:
+        for task in todo:
+            sid, _, _, seg = _scene_task(task)
+            done[sid] = seg
+            bar.update(1)
+    bar.close()
+    meta = {"dataset": str(ds.root.resolve()), "dataset_name": ds.name, "split": split, "scene_ids": ids,
+            "config": asdict(config), "version": version_string()}
+    result = SegmentSet.concatenate([done[s] for s in ids], meta=meta)
+    result.meta = meta
+    if out is not None:
+        result.save(out)
+        shutil.rmtree(parts_dir, ignore_errors=True)
+    return result
+
+
+def summarize(segments: SegmentSet) -> list[dict[str, Any]]:
+    """Per-object rows (obj_id, instances, points, mean visible fraction, mean visible pixels) plus an 'all' row."""
+    rows = []
+    for obj_id in segments.object_ids:
+        s = segments.of_object(obj_id)
+        vf = s.visib_fract[s.visib_fract >= 0]
+        rows.append({"obj_id": obj_id, "instances": len(s), "points": len(s) * s.num_points,
+                     "visib_fract": float(vf.mean()) if len(vf) else float("nan"),
+                     "visible_px": float(s.n_visible.mean())})
+    vf = segments.visib_fract[segments.visib_fract >= 0]
+    rows.append({"obj_id": "all", "instances": len(segments), "points": len(segments) * segments.num_points,
+                 "visib_fract": float(vf.mean()) if len(vf) else float("nan"),
+                 "visible_px": float(segments.n_visible.mean()) if len(segments) else float("nan")})
+    return rows
+
+
+def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, samples: int = 400_000,
+                      seed: int = 0) -> np.ndarray:
+    """Distance (M,) mm from points (M, 3) to a mesh surface, approximated by dense area-uniform surface samples."""
+    from .bop.models import ObjectModel
+
+    dense, _ = ObjectModel(-1, vertices, faces, None, None).sample_surface(samples, seed)
+    d, _ = cKDTree(dense).query(points)
+    return d
+
+
+def write_summary_markdown(rows: list[dict[str, Any]], path: str | Path) -> Path:
+    """Write the summary rows as a markdown table."""
+    lines = ["| object | instances | points | visible fraction | visible px |", "|---|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['obj_id']} | {r['instances']} | {r['points']} | {r['visib_fract']:.3f} | {r['visible_px']:.0f} |")
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+    return path

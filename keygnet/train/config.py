@@ -1,0 +1,174 @@
+"""Training configuration: nested dataclasses, YAML files, and the presets `paper` and `cpu`.
+
+A YAML file holds any subset of the fields, nested like the dataclasses:
+
+    preset: cpu            # optional: start from a preset
+    epochs: 30
+    model: {widths: [32, 32, 64, 64], norm: layer}
+    loss: {vote_type: radial, dispersion_weight: 1.0, gp_form: votes}
+    optim: {name: adam, lr: 0.001}
+
+Unknown keys are errors (ConfigError naming the key).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from ..errors import ConfigError
+from ..model.dgcnn import DGCNNConfig
+from .loss import LossConfig
+
+from .readout import READOUTS
+
+OPTIMIZERS: tuple[str, ...] = ("sgd", "adam")
+
+
+@dataclass
+class OptimConfig:
+    """Optimiser and learning-rate schedule (lr x gamma every step_size epochs; step_size 0 = constant)."""
+
+    name: str = "sgd"
+    lr: float = 1e-3
+    momentum: float = 0.9
+    weight_decay: float = 0.0
+    step_size: int = 50
+    gamma: float = 0.1
+
+
+@dataclass
+class ScheduleConfig:
+    """The alpha/beta weights of the two loss terms before and after swap_epoch (0-based)."""
+
+    alpha: tuple[float, float] = (0.7, 0.3)
+    beta: tuple[float, float] = (0.3, 0.7)
+    swap_epoch: int = 50
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run needs besides its data (see keygnet.train.trainer.train)."""
+
+    num_keypoints: int = 3
+    model: DGCNNConfig = field(default_factory=DGCNNConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    bound: str = "sphere"
+    bound_radius: float = 2.0  # x the model box's half-diagonal, about its centre
+    epochs: int = 150
+    batch_size: int = 32
+    micro_batch: int = 8  # gradient accumulation chunk (0 = whole batch); exact for LayerNorm
+    points: int = 1024
+    val_fraction: float = 0.1
+    seed: int = 0
+    readout: str = "model"
+    readout_points: int = 0  # 0 = `points`
+    preset: str = "paper"
+
+    @property
+    def vote_type(self) -> str:
+        return self.loss.vote_type
+
+    def validate(self) -> TrainConfig:
+        if self.num_keypoints < 3:
+            raise ConfigError("num_keypoints must be >= 3 (a pose needs 3 non-collinear keypoints)")
+        if self.optim.name not in OPTIMIZERS:
+            raise ConfigError(f"optim.name must be one of {', '.join(OPTIMIZERS)}, got {self.optim.name!r}")
+        if self.readout not in READOUTS:
+            raise ConfigError(f"readout must be one of {', '.join(READOUTS)}, got {self.readout!r}")
+        if self.bound not in ("sphere", "none"):
+            raise ConfigError(f"bound must be 'sphere' or 'none', got {self.bound!r}")
+        if self.epochs < 1 or self.batch_size < 1 or self.points < 8:
+            raise ConfigError("epochs and batch_size must be >= 1, points >= 8")
+        if not 0 <= self.val_fraction < 1:
+            raise ConfigError("val_fraction must be in [0, 1)")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["model"]["widths"] = list(self.model.widths)
+        d["model"]["mlp"] = list(self.model.mlp)
+        d["schedule"]["alpha"] = list(self.schedule.alpha)
+        d["schedule"]["beta"] = list(self.schedule.beta)
+        return d
+
+
+def preset(name: str) -> TrainConfig:
+    """A named preset: `paper` (the paper's sizes and optimiser) or `cpu` (a useful run in < 30 min on 2 cores)."""
+    if name == "paper":
+        return TrainConfig(preset="paper")
+    if name == "cpu":
+        return TrainConfig(
+            model=DGCNNConfig(k=16, widths=(32, 32, 64, 64), emb_dims=256, mlp=(256, 128), dropout=0.2,
+                              norm="layer", transform=False),
+            optim=OptimConfig(name="adam", lr=1e-3, step_size=0),
+            schedule=ScheduleConfig(swap_epoch=8),
+            epochs=24, batch_size=16, micro_batch=0, points=512, preset="cpu")
+    raise ConfigError(f"unknown preset {name!r}; expected 'paper' or 'cpu'")
+
+
+PRESETS: tuple[str, ...] = ("paper", "cpu")
+
+
+def _merge(obj: Any, values: Mapping[str, Any], where: str) -> Any:
+    if not isinstance(values, Mapping):
+        raise ConfigError(f"{where}: expected a mapping, got {type(values).__name__}")
+    names = {f.name: f for f in fields(obj)}
+    for key, value in values.items():
+        if key not in names:
+            raise ConfigError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(names))})")
+        current = getattr(obj, key)
+        if is_dataclass(current):
+            setattr(obj, key, _merge(copy.deepcopy(current), value, f"{where}.{key}"))
+        elif isinstance(current, tuple):
+            setattr(obj, key, tuple(value))
+        else:
+            setattr(obj, key, value)
+    return obj
+
+
+def config_from_dict(values: Mapping[str, Any], base: TrainConfig | None = None) -> TrainConfig:
+    """A TrainConfig from nested values over `base` (default: the preset named in values, else `paper`)."""
+    values = dict(values)
+    if base is None:
+        base = preset(str(values.get("preset", "paper")))
+    cfg = _merge(copy.deepcopy(base), values, "config")
+    try:
+        cfg.model.__post_init__()
+        cfg.loss.__post_init__()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return cfg.validate()
+
+
+def load_config(path: str | Path, base: TrainConfig | None = None) -> TrainConfig:
+    """Read a YAML config file (see the module docstring)."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        values = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
+    try:
+        return config_from_dict(values, base)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def save_config(path: str | Path, config: TrainConfig) -> Path:
+    """Write the config as YAML (readable back by load_config)."""
+    import yaml
+
+    from ..fileio import atomic_path
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
+    return path

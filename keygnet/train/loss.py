@@ -1,0 +1,208 @@
+"""The KeyGNet loss: vote-distribution similarity over all keypoint pairs + dispersion, vectorised.
+
+    L = alpha * (D_votes + P) + beta * w * D_disp (+ separation floor)
+
+- D_votes: for each segment, the mean over ALL keypoint pairs (i, j), i < j (ordered pairs for the asymmetric KL and
+  CE), of the distance between the two keypoints' distributions of the vote statistic of keygnet.votes.vote_statistic
+  (radius for radial and offset votes, angular spread for vector votes), by keygnet.distributions: exact 1-D W1
+  (default) or KL / JS / CE between soft histograms. Differentiable for every vote type.
+- D_disp = mean over pairs of exp(-gamma ||k_i - k_j|| / unit) (gamma 0.5).
+- P, the gradient penalty (lambda, default 10; 0 disables), in one of two forms:
+  * "votes" (the paper's, Eq. 3, on the critic's input, the votes): with the exact 1-D W1 the critic of a keypoint
+    pair is known in closed form, the Kantorovich potential f with slope f' = sign(F_j - F_i) (F the empirical CDFs
+    of the two keypoints' vote statistics). Following WGAN-GP, the penalty is evaluated on interpolates
+    v^ = eps v_i + (1 - eps) v_j of the two votes of the same surface point (eps ~ U(0, 1), the joint distribution of
+    the pair): (|f'(v^)| - 1)^2 is 1 where the two CDFs coincide (flat critic) and 0 elsewhere, so P = lambda x the
+    fraction of interpolated votes at which the two vote CDFs are equal. It is piecewise constant in the votes:
+    it enters the loss value, never its gradient -- the exact W1 is 1-Lipschitz by construction, and in WGAN-GP the
+    penalty constrains the critic, never the generator. Its cost is one searchsorted per pair.
+  * "input" (the official code's): lambda * mean over points of (||d(sum of the network's outputs)/d input_point|| - 1)^2,
+    the gradient of the network with respect to its input xyz+rgb, by double backward (see input_gradient_penalty).
+    This one has a gradient (it regularises the network's input sensitivity) and costs a second forward and a
+    double backward through the whole network.
+- Units ("units" = "object", default): each segment's radii and keypoint distances are divided by its object's radius
+  (diameter / 2), the per-object analogue of the paper's normalised unit (the largest half-extent), so that gamma, the
+  dispersion weight and the vote distance mean the same for a 60 mm ape and a 260 mm driller. "dataset": divided by
+  the one dataset scale (the paper / official code). Angular statistics (vector votes) are radians either way.
+- Separation floor (optional, `min_separation` > 0): sep_weight * mean over pairs relu(min_separation - d / diameter)^2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+
+import torch
+
+from ..distributions import METRICS, mean_offdiagonal, pairwise_distance, w1_sorted
+from ..votes import VOTE_TYPES, vote_statistic
+
+GP_FORMS: tuple[str, ...] = ("votes", "input", "none")
+UNITS: tuple[str, ...] = ("object", "dataset")
+_LENGTH_STATISTICS = ("radial", "offset")
+
+
+@dataclass
+class LossConfig:
+    """Settings of the KeyGNet loss (see the module docstring)."""
+
+    vote_type: str = "radial"
+    metric: str = "w1"
+    bins: int = 32
+    bandwidth: float = 1.0
+    gamma: float = 0.5
+    dispersion_weight: float = 1.0
+    gp_lambda: float = 10.0
+    gp_form: str = "votes"
+    units: str = "object"
+    min_separation: float = 0.0  # fraction of the object diameter; 0 = off
+    separation_weight: float = 100.0
+
+    def __post_init__(self) -> None:
+        if self.vote_type not in VOTE_TYPES:
+            raise ValueError(f"unknown vote type {self.vote_type!r}; expected one of {', '.join(VOTE_TYPES)}")
+        if self.metric not in METRICS:
+            raise ValueError(f"unknown metric {self.metric!r}; expected one of {', '.join(METRICS)}")
+        if self.gp_form not in GP_FORMS:
+            raise ValueError(f"unknown gradient-penalty form {self.gp_form!r}; expected one of {', '.join(GP_FORMS)}")
+        if self.units not in UNITS:
+            raise ValueError(f"unknown units {self.units!r}; expected one of {', '.join(UNITS)}")
+        if self.gamma <= 0 or self.dispersion_weight < 0 or self.gp_lambda < 0:
+            raise ValueError("gamma must be > 0, dispersion_weight and gp_lambda >= 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class LossTerms:
+    """Per-segment terms (B,) and the scalar total that is minimised."""
+
+    total: torch.Tensor  # scalar: mean over the batch of the per-segment total
+    per_segment: torch.Tensor  # (B,)
+    vote: torch.Tensor  # (B,) mean pairwise vote distance
+    dispersion: torch.Tensor  # (B,) mean pairwise exp(-gamma d)
+    penalty: torch.Tensor  # (B,) gradient penalty (times lambda)
+    separation: torch.Tensor  # (B,) separation-floor penalty (times its weight)
+    alpha: float = 1.0
+    beta: float = 0.0
+
+
+@lru_cache(maxsize=64)
+def _pairs_cpu(k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    return tuple(torch.triu_indices(k, k, offset=1))  # type: ignore[return-value]
+
+
+def pair_indices(k: int, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """The K(K-1)/2 keypoint pairs i < j as two index tensors (P,)."""
+    i, j = _pairs_cpu(int(k))
+    return i.to(device), j.to(device)
+
+
+def scaled_statistic(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor, unit: torch.Tensor,
+                     R: torch.Tensor | None = None, t: torch.Tensor | None = None,
+                     K: torch.Tensor | None = None) -> torch.Tensor:
+    """The compared vote statistic (B, K, N): lengths divided by unit (B,) mm, angles in radians unchanged."""
+    stat = vote_statistic(vote_type, points, keypoints, R, t, K)
+    if vote_type in _LENGTH_STATISTICS:
+        stat = stat / unit.view(-1, 1, 1)
+    return stat
+
+
+def pairwise_vote_distance(stat: torch.Tensor, metric: str = "w1", bins: int = 32,
+                           bandwidth: float = 1.0) -> torch.Tensor:
+    """Mean over keypoint pairs of the distance between vote distributions: stat (B, K, N) -> (B,)."""
+    if metric == "w1":
+        s = torch.sort(stat, dim=-1).values
+        i, j = pair_indices(stat.shape[1], stat.device)
+        return w1_sorted(s[:, i], s[:, j]).mean(-1)
+    return mean_offdiagonal(pairwise_distance(stat, metric, bins, bandwidth))
+
+
+def dispersion(keypoints: torch.Tensor, unit: torch.Tensor, gamma: float = 0.5) -> torch.Tensor:
+    """Mean over pairs of exp(-gamma ||k_i - k_j|| / unit): keypoints (B, K, 3) mm, unit (B,) mm -> (B,)."""
+    i, j = pair_indices(keypoints.shape[1], keypoints.device)
+    d = pair_distances(keypoints)[:, i, j] / unit.view(-1, 1)
+    return torch.exp(-gamma * d).mean(-1)
+
+
+def pair_distances(keypoints: torch.Tensor) -> torch.Tensor:
+    """Distances (B, K, K) mm between keypoints (B, K, 3); differentiable (no NaN gradient at coincidence)."""
+    diff = keypoints[:, :, None, :] - keypoints[:, None, :, :]
+    return torch.sqrt((diff * diff).sum(-1) + 1e-12)
+
+
+def separation_penalty(keypoints: torch.Tensor, diameter: torch.Tensor, min_separation: float,
+                       weight: float) -> torch.Tensor:
+    """weight * mean over pairs relu(min_separation - d / diameter)^2 (B,); zero when min_separation <= 0."""
+    if min_separation <= 0 or weight <= 0:
+        return keypoints.new_zeros(keypoints.shape[0])
+    i, j = pair_indices(keypoints.shape[1], keypoints.device)
+    d = pair_distances(keypoints)[:, i, j] / diameter.view(-1, 1)
+    return weight * torch.relu(min_separation - d).pow(2).mean(-1)
+
+
+@torch.no_grad()
+def critic_flat_fraction(stat: torch.Tensor, eps: torch.Tensor | None = None,
+                         generator: torch.Generator | None = None) -> torch.Tensor:
+    """Mean over pairs of the fraction of interpolated votes where the two vote CDFs coincide: (B, K, N) -> (B,).
+
+    eps (B, P, N) uniform in [0, 1) (drawn from `generator` when None). See the module docstring ("votes" form).
+    """
+    b, k, n = stat.shape
+    i, j = pair_indices(k, stat.device)
+    if eps is None:
+        eps = torch.rand(b, len(i), n, generator=generator, dtype=stat.dtype).to(stat.device)
+    s = torch.sort(stat, dim=-1).values
+    vi, vj = stat[:, i], stat[:, j]
+    x = (eps * vi + (1 - eps) * vj).contiguous()
+    fi = torch.searchsorted(s[:, i].contiguous(), x, right=True)
+    fj = torch.searchsorted(s[:, j].contiguous(), x, right=True)
+    return (fi == fj).to(stat.dtype).mean(-1).mean(-1)
+
+
+def input_gradient_penalty(raw_fn, points: torch.Tensor, colors: torch.Tensor | None) -> torch.Tensor:
+    """The official code's penalty (B,): mean over points of (||d sum(raw_fn(x)) / d x_point|| - 1)^2, x = xyz (+rgb).
+
+    raw_fn(points, colors) -> network outputs; the gradient is taken with create_graph=True so that the penalty is
+    differentiable in the network's parameters (a double backward).
+    """
+    p = points.detach().requires_grad_(True)
+    c = None if colors is None else colors.detach().requires_grad_(True)
+    out = raw_fn(p, c)
+    inputs = [p] if c is None else [p, c]
+    grads = torch.autograd.grad(out.sum(), inputs, create_graph=True)
+    g = torch.cat(grads, -1)  # (B, N, 3 or 6)
+    norm = torch.sqrt((g * g).sum(-1) + 1e-12)
+    return ((norm - 1.0) ** 2).mean(-1)
+
+
+def keygnet_loss(keypoints: torch.Tensor, points: torch.Tensor, unit: torch.Tensor, diameter: torch.Tensor,
+                 config: LossConfig, alpha: float = 0.7, beta: float = 0.3, R: torch.Tensor | None = None,
+                 t: torch.Tensor | None = None, K: torch.Tensor | None = None, gp_eps: torch.Tensor | None = None,
+                 input_penalty: torch.Tensor | None = None) -> LossTerms:
+    """The loss of keypoints (B, K, 3) mm on segments points (B, N, 3) mm of objects with unit and diameter (B,) mm.
+
+    R (B, 3, 3), t (B, 3) mm and K (B, 3, 3) are needed for vector votes. gp_eps (B, P, N) are the interpolation
+    weights of the "votes" penalty (drawn from torch's global generator when None); input_penalty (B,) is the
+    unweighted "input" penalty computed by the caller (it needs the network).
+    """
+    stat = scaled_statistic(config.vote_type, points, keypoints, unit, R, t, K)
+    vote = pairwise_vote_distance(stat, config.metric, config.bins, config.bandwidth)
+    disp = dispersion(keypoints, unit, config.gamma)
+    zeros = vote.new_zeros(vote.shape)
+    if config.gp_lambda > 0 and config.gp_form == "votes":
+        penalty = config.gp_lambda * critic_flat_fraction(stat.detach(), gp_eps)
+    elif config.gp_lambda > 0 and config.gp_form == "input" and input_penalty is not None:
+        penalty = config.gp_lambda * input_penalty
+    else:
+        penalty = zeros
+    sep = separation_penalty(keypoints, diameter, config.min_separation, config.separation_weight)
+    per = alpha * (vote + penalty) + beta * config.dispersion_weight * disp + sep
+    return LossTerms(per.mean(), per, vote, disp, penalty, sep, alpha, beta)
+
+
+def loss_weights(epoch: int, alpha: tuple[float, float] = (0.7, 0.3), beta: tuple[float, float] = (0.3, 0.7),
+                 swap_epoch: int = 50) -> tuple[float, float]:
+    """The paper's schedule: (alpha[0], beta[0]) for epochs < swap_epoch, then (alpha[1], beta[1]) (0-based epochs)."""
+    return (alpha[0], beta[0]) if epoch < swap_epoch else (alpha[1], beta[1])

@@ -1,0 +1,125 @@
+"""Read-out: per-object keypoints (mm, BOP model frame) from a trained KeyGNet.
+
+- "model" (default): the network applied once to each object's full model point cloud -- `points` area-uniform
+  surface samples with their interpolated vertex colours (seeded), in the object frame. Every object of the dataset
+  gets keypoints, including objects with no segment in the cache; the result depends only on the model, the network
+  and the seed, not on which views happen to be in the cache.
+- "segments": the mean, per keypoint, of the network's outputs on all of the object's segments (objects without
+  segments fall back to "model"). Also reports the spread (RMS distance of the per-segment keypoints to the mean).
+- "shared": the paper's single set for all objects: the "model" read-out of every object expressed in the network's
+  normalised frame ((k - c_o) / R_o with the sphere bound, k / s without), averaged over objects, and mapped back into
+  each object's frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+import torch
+
+from ..model.keygnet import KeyGNet
+from ..segments import SegmentSet
+
+READOUTS: tuple[str, ...] = ("model", "segments", "shared")
+
+
+@dataclass
+class Readout:
+    """Keypoints {obj_id: (K, 3) mm} and per-object diagnostics."""
+
+    keypoints: dict[int, np.ndarray]
+    mode: str
+    info: dict[int, dict] = field(default_factory=dict)
+
+
+def model_cloud(model, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """n area-uniform samples (n, 3) mm and colours (n, 3) in [0, 1] (grey when the model has none)."""
+    pts, cols = model.sample_surface(n, seed)
+    if cols is None:
+        cols = np.full((n, 3), 0.5, np.float32)
+    return pts.astype(np.float32), np.clip(cols, 0, 1).astype(np.float32)
+
+
+@torch.no_grad()
+def _apply(net: KeyGNet, points: np.ndarray, colors: np.ndarray, rows: np.ndarray, device: torch.device,
+           batch: int = 16) -> np.ndarray:
+    out = []
+    for s in range(0, len(points), batch):
+        p = torch.as_tensor(points[s: s + batch], device=device)
+        c = torch.as_tensor(colors[s: s + batch], device=device)
+        r = torch.as_tensor(rows[s: s + batch], device=device)
+        out.append(net(p, c, r).double().cpu().numpy())
+    return np.concatenate(out) if out else np.zeros((0, net.num_keypoints, 3))
+
+
+def read_out(net: KeyGNet, mode: str, load_model: Callable[[int], object], obj_ids: list[int] | None = None,
+             segments: SegmentSet | None = None, points: int = 1024, seed: int = 0,
+             device: torch.device | str = "cpu") -> Readout:
+    """Per-object keypoints from the network (see the module docstring); load_model(obj_id) -> ObjectModel."""
+    if mode not in READOUTS:
+        raise ValueError(f"unknown read-out {mode!r}; expected one of {', '.join(READOUTS)}")
+    device = torch.device(device)
+    was_training = net.training
+    net.eval()
+    ids = list(obj_ids if obj_ids is not None else net.frames.obj_ids)
+    rows_of = {o: i for i, o in enumerate(net.frames.obj_ids)}
+    try:
+        clouds = [model_cloud(load_model(o), points, seed) for o in ids]
+        pts = np.stack([c[0] for c in clouds])
+        cols = np.stack([c[1] for c in clouds])
+        rows = np.array([rows_of[o] for o in ids], np.int64)
+        from_model = _apply(net, pts, cols, rows, device)
+        kps = {o: from_model[i] for i, o in enumerate(ids)}
+        info: dict[int, dict] = {o: {"source": "model"} for o in ids}
+        if mode == "segments" and segments is not None and len(segments):
+            for o in ids:
+                seg = segments.of_object(o)
+                if not len(seg):
+                    continue
+                idx = np.arange(min(seg.num_points, points))
+                per = _apply(net, seg.points[:, idx], seg.colors[:, idx], np.full(len(seg), rows_of[o]), device)
+                mean = per.mean(0)
+                spread = float(np.sqrt(((per - mean) ** 2).sum(-1).mean()))
+                kps[o] = mean
+                info[o] = {"source": "segments", "segments": len(seg), "spread_mm": spread,
+                           "model_minus_segments_mm": float(np.linalg.norm(from_model[ids.index(o)] - mean, axis=-1).mean())}
+        elif mode == "shared":
+            q = np.stack([_normalise(net, kps[o], rows_of[o]) for o in ids]).mean(0)
+            kps = {o: _denormalise(net, q, rows_of[o]) for o in ids}
+            info = {o: {"source": "shared"} for o in ids}
+    finally:
+        net.train(was_training)
+    return Readout(kps, mode, info)
+
+
+def _normalise(net: KeyGNet, kps: np.ndarray, row: int) -> np.ndarray:
+    if net.bound == "sphere":
+        return (kps - net.centers[row].cpu().numpy()) / float(net.radii[row])
+    return kps / net.scale
+
+
+def _denormalise(net: KeyGNet, q: np.ndarray, row: int) -> np.ndarray:
+    if net.bound == "sphere":
+        return net.centers[row].cpu().numpy() + float(net.radii[row]) * q
+    return q * net.scale
+
+
+def model_loader(dataset_root) -> Callable[[int], object]:
+    """obj_id -> ObjectModel of a BOP dataset (cached)."""
+    from ..bop.dataset import BopDataset
+
+    ds = BopDataset(dataset_root)
+    cache: dict[int, object] = {}
+
+    def load(obj_id: int):
+        if obj_id not in cache:
+            cache[obj_id] = ds.model(obj_id)
+        return cache[obj_id]
+
+    return load
+
+
+def keypoints_as_mapping(kps: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
+    return {int(k): np.asarray(v, float) for k, v in kps.items()}

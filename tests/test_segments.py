@@ -1,0 +1,189 @@
+"""Segment extraction and its cache."""
+
+import numpy as np
+import pytest
+
+from keygnet.errors import DataError
+from keygnet.segments import (SegmentConfig, SegmentSet, empty_segments, remove_outliers, resample_indices,
+                              surface_distances)
+
+
+def random_set(n=10, pts=16, seed=0):
+    rng = np.random.default_rng(seed)
+    from keygnet.geometry import random_rotations
+
+    return SegmentSet(points=rng.normal(size=(n, pts, 3)).astype(np.float32),
+                      colors=rng.random((n, pts, 3)).astype(np.float32),
+                      obj_ids=np.array([1, 2] * (n // 2), np.int32), scene_ids=np.zeros(n, np.int32),
+                      im_ids=np.arange(n, dtype=np.int32), gt_ids=np.zeros(n, np.int32),
+                      R_m2c=random_rotations(n, rng), t_m2c=rng.normal(size=(n, 3)) * 100,
+                      K=np.repeat(np.eye(3)[None], n, 0), n_visible=np.full(n, 500, np.int32),
+                      visib_fract=np.full(n, 0.5, np.float32), meta={"dataset": "x"})
+
+
+def test_resample_never_pads_and_is_seeded():
+    rng = np.random.default_rng(0)
+    idx = resample_indices(10, 25, rng)
+    assert len(idx) == 25 and set(idx) == set(range(10))  # every point kept, repeats fill the rest
+    idx = resample_indices(100, 25, np.random.default_rng(1))
+    assert len(np.unique(idx)) == 25
+    np.testing.assert_array_equal(idx, resample_indices(100, 25, np.random.default_rng(1)))
+    with pytest.raises(ValueError):
+        resample_indices(0, 5, rng)
+
+
+def test_remove_outliers_drops_far_and_isolated_points():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-20, 20, size=(2000, 3))
+    pts = np.vstack([pts, [[100.0, 0, 0]], [[0, 0, 29.0]]])  # outside the box; inside the margin but isolated
+    keep = remove_outliers(pts, np.full(3, -20.0), np.full(3, 20.0), margin_mm=10, radius_mm=5, min_neighbors=3)
+    assert keep[:2000].mean() > 0.99
+    assert not keep[2000] and not keep[2001]
+
+
+def test_save_load_roundtrip_subset_and_split(tmp_path):
+    s = random_set(10)
+    p = s.save(tmp_path / "c.npz")
+    t = SegmentSet.load(p)
+    np.testing.assert_array_equal(t.points, s.points)
+    assert t.meta == {"dataset": "x"} and len(t) == 10 and t.num_points == 16
+    assert t.object_ids == [1, 2] and len(t.of_object(2)) == 5
+    tr, va = t.split(0.4, seed=3)
+    assert len(tr) + len(va) == 10 and set(tr.im_ids).isdisjoint(va.im_ids)
+    assert sorted(np.unique(va.obj_ids)) == [1, 2]
+    tr2, _ = t.split(0.4, seed=3)
+    np.testing.assert_array_equal(tr.im_ids, tr2.im_ids)
+    pc = t.points_camera()
+    np.testing.assert_allclose(pc[3], t.points[3] @ t.R_m2c[3].T + t.t_m2c[3], rtol=1e-5, atol=1e-3)
+    assert len(SegmentSet.concatenate([t, empty_segments(16)])) == 10
+
+
+def test_load_rejects_bad_caches(tmp_path):
+    with pytest.raises(DataError, match="not found"):
+        SegmentSet.load(tmp_path / "none.npz")
+    np.savez(tmp_path / "x.npz", points=np.zeros((2, 4, 3)))
+    with pytest.raises(DataError, match="missing arrays"):
+        SegmentSet.load(tmp_path / "x.npz")
+    s = random_set(4)
+    s.points[0, 0, 0] = np.nan
+    s.save(tmp_path / "nan.npz")
+    with pytest.raises(DataError, match="NaN"):
+        SegmentSet.load(tmp_path / "nan.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(DataError, match="cannot read"):
+        SegmentSet.load(tmp_path / "junk.npz")
+
+
+def test_surface_distance_of_points_on_a_box():
+    import trimesh
+
+    m = trimesh.creation.box(extents=[20.0, 20.0, 20.0])
+    pts = np.array([[10.0, 0, 0], [0, 0, 13.0], [0, 0, 0]])
+    d = surface_distances(pts, m.vertices, m.faces, samples=200_000)
+    np.testing.assert_allclose(d, [0.0, 3.0, 10.0], atol=0.2)
+
+
+def test_config_key_changes_with_settings():
+    assert SegmentConfig().key() == SegmentConfig().key()
+    assert SegmentConfig(num_points=512).key() != SegmentConfig().key()
+
+
+def test_synthetic_segments_lie_on_the_model_surface(synth_root, tmp_path):
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.segments import extract_segments
+
+    seg = extract_segments(synth_root, "test", SegmentConfig(num_points=256), out=tmp_path / "s.npz", progress=False)
+    assert len(seg) >= 6 and seg.points.dtype == np.float32 and seg.points.shape[1:] == (256, 3)
+    assert (seg.colors >= 0).all() and (seg.colors <= 1).all() and seg.colors.std() > 0.02
+    assert (seg.n_visible >= 100).all()
+    ds = BopDataset(synth_root)
+    for oid in seg.object_ids:
+        s = seg.of_object(oid)
+        m = ds.model(oid)
+        d = surface_distances(s.points.reshape(-1, 3), m.vertices, m.faces)
+        assert np.median(d) < 1.5, (oid, np.median(d))
+    # the pose metadata maps the object-frame points back onto the measured depth
+    rec = ds.split("test").scene(int(seg.scene_ids[0])).image(int(seg.im_ids[0]))
+    pc = seg.points_camera()[0]
+    uv = (pc @ rec.K.T)[:, :2] / pc[:, 2:3]
+    depth = rec.depth()
+    d_meas = depth[np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)]
+    np.testing.assert_allclose(d_meas, pc[:, 2], atol=1.0)
+
+
+def test_extraction_is_deterministic_and_independent_of_workers(synth_root, tmp_path):
+    from keygnet.segments import extract_segments
+
+    a = extract_segments(synth_root, "test", SegmentConfig(num_points=64, seed=3), progress=False)
+    b = extract_segments(synth_root, "test", SegmentConfig(num_points=64, seed=3), workers=2, progress=False)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.obj_ids, b.obj_ids)
+    c = extract_segments(synth_root, "test", SegmentConfig(num_points=64, seed=4), progress=False)
+    assert not np.array_equal(a.points, c.points)
+
+
+def test_interrupted_extraction_resumes_without_redoing_finished_scenes(synth_root, tmp_path, monkeypatch):
+    import keygnet.segments as segmod
+
+    out = tmp_path / "cache.npz"
+    cfg = SegmentConfig(num_points=64)
+    real = segmod.extract_image
+    calls = []
+
+    def crash_in_scene_1(rec, config, infos):
+        if rec.scene_id == 1:
+            raise KeyboardInterrupt
+        calls.append(rec.scene_id)
+        return real(rec, config, infos)
+
+    monkeypatch.setattr(segmod, "extract_image", crash_in_scene_1)
+    with pytest.raises(KeyboardInterrupt):
+        segmod.extract_segments(synth_root, "test", cfg, out=out, progress=False)
+    assert not out.exists() and calls == [0, 0, 0]
+    assert len(list((tmp_path / "cache.npz.parts").glob("scene_000000_*.npz"))) == 1
+
+    calls.clear()
+
+    def count(rec, config, infos):
+        calls.append(rec.scene_id)
+        return real(rec, config, infos)
+
+    monkeypatch.setattr(segmod, "extract_image", count)
+    resumed = segmod.extract_segments(synth_root, "test", cfg, out=out, progress=False)
+    assert calls == [1, 1, 1]  # scene 0 was not redone
+    fresh = segmod.extract_segments(synth_root, "test", cfg, progress=False)
+    np.testing.assert_array_equal(resumed.points, fresh.points)
+    assert out.exists() and not (tmp_path / "cache.npz.parts").exists()
+
+
+def test_missing_masks_name_the_command(tmp_path, synth_root):
+    import shutil
+
+    from keygnet.segments import extract_segments
+
+    root = tmp_path / "ds"
+    shutil.copytree(synth_root, root)
+    shutil.rmtree(root / "test" / "000000" / "mask_visib")
+    with pytest.raises(DataError, match="keygnet masks"):
+        extract_segments(root, "test", progress=False)
+
+
+def test_real_lmo_frame_segments_after_derived_masks(lmo_root, tmp_path):
+    import shutil
+
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.bop.masks import derive_masks
+    from keygnet.segments import extract_segments
+
+    root = tmp_path / "lmo"
+    shutil.copytree(lmo_root, root)
+    for p in root.rglob("*"):
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    derive_masks(root, "test", progress=False)
+    seg = extract_segments(root, "test", progress=False)
+    ds = BopDataset(root)
+    assert seg.object_ids == ds.obj_ids  # all 8 objects have >= 100 visible pixels with depth
+    for i in range(len(seg)):
+        m = ds.model(int(seg.obj_ids[i]))
+        d = surface_distances(seg.points[i], m.vertices, m.faces)
+        assert np.median(d) < 4.0, (seg.obj_ids[i], np.median(d))

@@ -1,0 +1,124 @@
+"""Trainer: bit-for-bit resume, best checkpoint by validation loss, seeds, config files and presets."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from keygnet.errors import ConfigError
+from keygnet.keypoints.io import load_keypoints
+from keygnet.model.dgcnn import DGCNNConfig
+from keygnet.train.config import config_from_dict, load_config, preset, save_config
+from keygnet.train.trainer import load_checkpoint, model_from_checkpoint, train
+from keygnet_tiny import make_dataset, make_segments
+
+
+def tiny_config(**kw):
+    cfg = preset("cpu")
+    cfg.model = DGCNNConfig(k=6, widths=(8, 8), emb_dims=16, mlp=(16, 8), dropout=0.3, norm="layer", transform=False)
+    cfg.epochs, cfg.points, cfg.batch_size, cfg.val_fraction = 3, 48, 6, 0.25
+    cfg.schedule.swap_epoch = 1
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = make_dataset(tmp_path_factory.mktemp("tiny") / "ds")
+    seg = make_segments(root, per_object=10, points=64)
+    path = root.parent / "seg.npz"
+    seg.save(path)
+    return root, path
+
+
+def _rows(path):
+    with open(path, newline="") as fh:
+        return [{k: v for k, v in r.items() if k not in ("seconds", "segments_per_s")} for r in csv.DictReader(fh)]
+
+
+def test_resume_continues_bit_for_bit(tiny, tmp_path):
+    _, seg = tiny
+    full = train(tiny_config(), seg, tmp_path / "full", progress=False)
+    part = train(tiny_config(), seg, tmp_path / "part", progress=False, max_epochs_this_call=2)
+    assert part.epochs_done == 2 and part.keypoints_path is None  # "killed" after 2 epochs: no read-out yet
+    resumed = train(tiny_config(), seg, tmp_path / "part", progress=False, resume=True)
+    assert resumed.epochs_done == 3
+    a = load_checkpoint(tmp_path / "full" / "checkpoint.pt")
+    b = load_checkpoint(tmp_path / "part" / "checkpoint.pt")
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    for sa, sb in zip(a["optim"]["state"].values(), b["optim"]["state"].values()):
+        for k in sa:
+            assert torch.equal(torch.as_tensor(sa[k]), torch.as_tensor(sb[k]))
+    assert _rows(tmp_path / "full" / "log.csv") == _rows(tmp_path / "part" / "log.csv")
+    ka = load_keypoints(full.keypoints_path)
+    kb = load_keypoints(resumed.keypoints_path)
+    for o in ka.obj_ids:
+        assert (ka[o] == kb[o]).all()
+
+
+def test_best_checkpoint_has_the_lowest_validation_loss(tiny, tmp_path):
+    _, seg = tiny
+    res = train(tiny_config(epochs=4), seg, tmp_path / "run", progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    vals = [float(r["val_loss"]) for r in rows]
+    assert len(vals) == 4
+    best = min(range(4), key=lambda i: vals[i])
+    state = load_checkpoint(tmp_path / "run" / "best.pt")
+    assert state["epoch"] == best == res.best_epoch
+    kp = json.loads((tmp_path / "run" / "keypoints.json").read_text())
+    assert kp["params"]["best_epoch"] == best and kp["method"] == "keygnet"
+    assert sorted(map(int, kp["keypoints"])) == [1, 2]  # every object of the dataset
+    # the read-out used the best network: re-reading it from best.pt gives the same keypoints
+    net, cfg = model_from_checkpoint(state)
+    from keygnet.train.readout import model_loader, read_out
+
+    ro = read_out(net, cfg.readout, model_loader(tiny[0]), [1, 2], points=cfg.points, seed=cfg.seed)
+    for o in (1, 2):
+        assert torch.allclose(torch.as_tensor(ro.keypoints[o]), torch.tensor(kp["keypoints"][str(o)],
+                                                                            dtype=torch.float64), atol=1e-4)
+
+
+def test_seeds_make_runs_reproducible_and_distinct(tiny, tmp_path):
+    _, seg = tiny
+    a = train(tiny_config(epochs=1), seg, tmp_path / "a", progress=False)
+    b = train(tiny_config(epochs=1), seg, tmp_path / "b", progress=False)
+    c = train(tiny_config(epochs=1, seed=1), seg, tmp_path / "c", progress=False)
+    ka, kb, kc = (load_keypoints(r.keypoints_path) for r in (a, b, c))
+    assert all((ka[o] == kb[o]).all() for o in ka.obj_ids)
+    assert any((ka[o] != kc[o]).any() for o in ka.obj_ids)
+
+
+def test_resume_guards(tiny, tmp_path):
+    _, seg = tiny
+    train(tiny_config(epochs=1), seg, tmp_path / "run", progress=False)
+    with pytest.raises(ConfigError, match="--resume"):
+        train(tiny_config(epochs=1), seg, tmp_path / "run", progress=False)
+    other = tiny_config(epochs=2)
+    other.loss.dispersion_weight = 3.0
+    with pytest.raises(ConfigError, match="different configuration"):
+        train(other, seg, tmp_path / "run", progress=False, resume=True)
+
+
+def test_config_yaml_round_trip_presets_and_errors(tmp_path):
+    cfg = preset("cpu")
+    cfg.loss.dispersion_weight = 2.5
+    save_config(tmp_path / "c.yaml", cfg)
+    back = load_config(tmp_path / "c.yaml")
+    assert back.to_dict() == cfg.to_dict()
+    paper = preset("paper")
+    assert paper.model.norm == "layer" and paper.model.transform and paper.model.widths == (64, 64, 128, 256)
+    assert paper.optim.name == "sgd" and paper.optim.lr == 1e-3 and paper.optim.step_size == 50
+    assert paper.optim.gamma == 0.1 and paper.loss.gp_lambda == 10 and paper.loss.gamma == 0.5
+    assert paper.schedule.alpha == (0.7, 0.3) and paper.schedule.swap_epoch == 50 and paper.batch_size == 32
+    (tmp_path / "bad.yaml").write_text("loss: {dispersion_wieght: 1}\n")
+    with pytest.raises(ConfigError, match="dispersion_wieght"):
+        load_config(tmp_path / "bad.yaml")
+    with pytest.raises(ConfigError, match="unknown preset"):
+        config_from_dict({"preset": "gpu"})
+    official = config_from_dict({"model": {"norm": "batch", "widths": [32, 64, 128, 256], "transform": False}})
+    assert official.model.widths == (32, 64, 128, 256)

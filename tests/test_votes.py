@@ -1,0 +1,121 @@
+"""Votes against geometry worked by hand (keygnet.geometry projections, numpy distances)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from keygnet import geometry as g
+from keygnet.votes import (VOTE_TYPES, angular_spread, needs_pose, offset_votes, radial_votes, vector3d_votes,
+                           vector_votes, vote_magnitude, vote_statistic, votes)
+
+RNG = np.random.default_rng(7)
+B, N, KP = 3, 25, 4
+PTS = RNG.normal(scale=40, size=(B, N, 3))
+KPS = RNG.normal(scale=60, size=(KP, 3))
+R = g.random_rotations(B, RNG)
+T = np.stack([RNG.uniform(-50, 50, B), RNG.uniform(-50, 50, B), RNG.uniform(600, 900, B)], axis=1)
+K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+tt = torch.tensor
+
+
+def test_radial_votes_are_distances_for_shared_and_per_segment_keypoints():
+    r = radial_votes(tt(PTS), tt(KPS)).numpy()
+    assert r.shape == (B, KP, N)
+    ref = np.linalg.norm(KPS[None, :, None, :] - PTS[:, None, :, :], axis=-1)
+    np.testing.assert_allclose(r, ref, rtol=1e-9)
+    per = np.stack([KPS + b for b in range(B)])
+    r2 = radial_votes(tt(PTS), tt(per)).numpy()
+    np.testing.assert_allclose(r2[2], np.linalg.norm((KPS + 2)[:, None] - PTS[2][None], axis=-1), rtol=1e-9)
+
+
+def test_offset_votes_object_and_camera_frame():
+    o = offset_votes(tt(PTS), tt(KPS)).numpy()
+    assert o.shape == (B, KP, N, 3)
+    np.testing.assert_allclose(o[1, 2, 5], KPS[2] - PTS[1, 5])
+    oc = offset_votes(tt(PTS), tt(KPS), tt(R)).numpy()
+    for b in range(B):
+        k_cam = g.transform_points(KPS, R[b], T[b])
+        p_cam = g.transform_points(PTS[b], R[b], T[b])
+        np.testing.assert_allclose(oc[b], k_cam[:, None] - p_cam[None], atol=1e-9)
+
+
+def test_vector_votes_match_projected_geometry():
+    v = vector_votes(tt(PTS), tt(KPS), tt(R), tt(T), tt(K)).numpy()
+    assert v.shape == (B, KP, N, 2)
+    np.testing.assert_allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-9)
+    for b in range(B):
+        pu = g.project_model(PTS[b], R[b], T[b], K)
+        ku = g.project_model(KPS, R[b], T[b], K)
+        d = ku[:, None] - pu[None]
+        np.testing.assert_allclose(v[b], d / np.linalg.norm(d, axis=-1, keepdims=True), atol=1e-8)
+    # a per-segment K broadcasts the same way
+    v2 = vector_votes(tt(PTS), tt(KPS), tt(R), tt(T), tt(np.repeat(K[None], B, 0))).numpy()
+    np.testing.assert_allclose(v2, v, atol=1e-12)
+
+
+def test_vector3d_votes_are_unit_directions_to_the_keypoint():
+    v = vector3d_votes(tt(PTS), tt(KPS)).numpy()
+    d = KPS[None, :, None] - PTS[:, None]
+    np.testing.assert_allclose(v, d / np.linalg.norm(d, axis=-1, keepdims=True), atol=1e-9)
+
+
+def test_angular_spread_by_hand():
+    same = torch.tensor([[[[1.0, 0.0]] * 5]])  # (1, 1, 5, 2): all votes agree
+    assert float(angular_spread(same).max()) < 2e-3
+    a = np.deg2rad(30.0)
+    fan = torch.tensor([[[[np.cos(a), np.sin(a)], [np.cos(a), -np.sin(a)]]]])  # mean direction +x
+    np.testing.assert_allclose(angular_spread(fan).numpy(), a, atol=1e-6)
+
+
+def test_vote_statistic_per_type():
+    r = vote_statistic("radial", tt(PTS), tt(KPS)).numpy()
+    np.testing.assert_allclose(r, radial_votes(tt(PTS), tt(KPS)).numpy())
+    # offset votes are compared by magnitude: the raw offsets of two keypoints are translates of each other
+    np.testing.assert_allclose(vote_statistic("offset", tt(PTS), tt(KPS), tt(R), tt(T), tt(K)).numpy(), r)
+    vs = vote_statistic("vector", tt(PTS), tt(KPS), tt(R), tt(T), tt(K)).numpy()
+    v = vector_votes(tt(PTS), tt(KPS), tt(R), tt(T), tt(K)).numpy()
+    m = v.mean(2, keepdims=True)
+    m /= np.linalg.norm(m, axis=-1, keepdims=True)
+    np.testing.assert_allclose(vs, np.arccos(np.clip((v * m).sum(-1), -1 + 1e-6, 1 - 1e-6)), atol=1e-6)
+    v3 = vote_statistic("vector3d", tt(PTS), tt(KPS)).numpy()
+    assert v3.shape == (B, KP, N) and np.all((v3 >= 0) & (v3 <= np.pi))
+    with pytest.raises(ValueError, match="unknown vote type"):
+        vote_statistic("radius", tt(PTS), tt(KPS))
+    with pytest.raises(ValueError, match="pose"):
+        vote_statistic("vector", tt(PTS), tt(KPS))
+
+
+def test_votes_dispatch_shapes():
+    shapes = {"radial": (B, KP, N), "offset": (B, KP, N, 3), "vector": (B, KP, N, 2), "vector3d": (B, KP, N, 3)}
+    for vt in VOTE_TYPES:
+        assert tuple(votes(vt, tt(PTS), tt(KPS), tt(R), tt(T), tt(K)).shape) == shapes[vt]
+    assert needs_pose("vector") and not needs_pose("radial")
+    with pytest.raises(ValueError):
+        votes("nope", tt(PTS), tt(KPS))
+
+
+def test_vote_magnitude_pixels_for_vector_votes():
+    m = vote_magnitude("vector", tt(PTS), tt(KPS), tt(R), tt(T), tt(K)).numpy()
+    for b in range(B):
+        d = g.project_model(KPS, R[b], T[b], K)[:, None] - g.project_model(PTS[b], R[b], T[b], K)[None]
+        np.testing.assert_allclose(m[b], np.linalg.norm(d, axis=-1), rtol=1e-8)
+    np.testing.assert_allclose(vote_magnitude("offset", tt(PTS), tt(KPS)).numpy(),
+                               radial_votes(tt(PTS), tt(KPS)).numpy())
+    with pytest.raises(ValueError):
+        vote_magnitude("vector", tt(PTS), tt(KPS))
+
+
+def test_radial_votes_gradient_matches_finite_differences():
+    kp = torch.tensor(KPS[:2], requires_grad=True)
+    f = lambda k: radial_votes(tt(PTS), k).sum()  # noqa: E731
+    f(kp).backward()
+    eps = 1e-6
+    num = np.zeros_like(KPS[:2])
+    for i in range(2):
+        for c in range(3):
+            d = np.zeros_like(KPS[:2])
+            d[i, c] = eps
+            num[i, c] = (f(tt(KPS[:2] + d)).item() - f(tt(KPS[:2] - d)).item()) / (2 * eps)
+    np.testing.assert_allclose(kp.grad.numpy(), num, rtol=1e-5)
