@@ -161,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     for r in fps_rows:
         print(f"| {r['task']} | {1e3 * r['keygnet_f64_s']:.1f} | {1e3 * r['keygnet_f32_s']:.1f} | "
               f"{1e3 * r.get('fpsample_vanilla_s', float('nan')):.1f} | "
-              f"{1e3 * r.get('fpsample_kdline_s', float('nan')):.1f} | {r.get('ratio_f64_vs_fpsample', float('nan')):.2f} | "
+              f"{1e3 * r.get('fpsample_kdline_s', float('nan')):.1f} | "
+              f"{r.get('ratio_f64_vs_fpsample', float('nan')):.2f} | "
               f"{r.get('ratio_f32_vs_fpsample', float('nan')):.2f} | {r.get('same_indices_as_fpsample', '-')} |")
     print(f"\n{vote_rows[0]['task']}, median of {repeats}:")
     print("| torch threads | vectorised (ms) | vectorised fwd+bwd (ms) | loop torch (ms) | loop scipy (ms) | "
@@ -172,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{1e3 * r['loop_torch_s']:.1f} | {1e3 * r['loop_scipy_s']:.1f} | {r['speedup_vs_loop_torch']:.1f}x | "
               f"{r['speedup_vs_loop_scipy']:.1f}x | {r['max_abs_diff_vs_scipy_mm']:.2g} |")
     print(f"\nsorting the (32, 8, 1024) radii, median of {repeats}:")
-    print("| torch threads | torch.sort (ms) | sort_samples (ms) | with backward: torch.sort (ms) | sort_samples (ms) |")
+    print("| torch threads | torch.sort (ms) | sort_samples (ms) | with backward: torch.sort (ms) | "
+          "sort_samples (ms) |")
     print("|---:|---:|---:|---:|---:|")
     for r in vote_rows:
         print(f"| {r['torch_threads']} | {1e3 * r['torch_sort_s']:.2f} | {1e3 * r['sort_samples_s']:.2f} | "

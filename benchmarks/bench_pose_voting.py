@@ -70,7 +70,7 @@ def per_segment(fn, n: int, repeats: int) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="2 segments, 1 repeat, 256 points")
+    ap.add_argument("--quick", action="store_true", help="1 segment, 1 repeat, 256 points")
     ap.add_argument("--out", type=Path, default=Path("bench_out/bench_pose_voting.json"))
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
@@ -78,10 +78,10 @@ def main() -> int:
     repeats = 1 if args.quick else args.repeats
     data = lmo_segments(points)
     if data is None:
-        print("LM-O sample absent: nothing to measure on real segments")
-        return 1
+        print(f"LM-O sample absent at {LMO}: nothing to measure on real segments (skipped)")
+        return 0
     seg, kp9, kp3 = data
-    n = 2 if args.quick else len(seg)
+    n = 1 if args.quick else len(seg)
     pc = segment_points_camera(seg)
     k9 = gt_keypoints_camera(seg, kp9)
     k3 = gt_keypoints_camera(seg, kp3)

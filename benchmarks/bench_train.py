@@ -150,7 +150,7 @@ def bench_loss(vote: str, b: int, n: int, k: int, reps: int, device: torch.devic
     def slow():
         return loop_loss(kps, data.points, data.unit, cfg, 0.7, 0.3, *pose, eps)
 
-    vf, vs = float(fast()), float(slow())
+    vf, vs = float(fast().detach()), float(slow().detach())
     res = {"vote": vote, "b": b, "n": n, "k": k, "value_fast": vf, "value_loop": vs}
     for name, fn in (("fast", fast), ("loop", slow)):
         ts = []

@@ -189,8 +189,9 @@ def analyze(kpsets: dict[str, KeypointSet], segments: SegmentSet, vote_type: str
     seg_objs = set(segments.object_ids)
     objects = sorted({o for ks in kpsets.values() for o in ks.obj_ids} & seg_objs)
     if not objects:
-        raise ConfigError("no object has both segments and keypoints "
-                         f"(segments: {sorted(seg_objs)}; keypoints: {sorted({o for k in kpsets.values() for o in k.obj_ids})})")
+        have = sorted({o for k in kpsets.values() for o in k.obj_ids})
+        raise ConfigError(f"no object has both segments and keypoints (segments: {sorted(seg_objs)}; "
+                          f"keypoints: {have})")
     rows: list[AnalysisRow] = []
     for obj_id in objects:
         batch = segment_batch(segments.of_object(obj_id), max_segments, points, seed, device=device)

@@ -154,13 +154,56 @@ class SegmentConfig:
 def remove_outliers(points_obj: np.ndarray, bbox_min: np.ndarray, bbox_max: np.ndarray, margin_mm: float,
                     radius_mm: float, min_neighbors: int) -> np.ndarray:
     """Keep mask (M,) of object-frame points (M, 3) mm: inside the model box grown by margin, with enough neighbours."""
-    keep = np.all((points_obj >= bbox_min - margin_mm) & (points_obj <= bbox_max + margin_mm), axis=1)
-    if min_neighbors > 0 and keep.sum() > min_neighbors:
-        idx = np.flatnonzero(keep)
-        tree = cKDTree(points_obj[idx])
-        counts = tree.query_ball_point(points_obj[idx], r=radius_mm, return_length=True)
-        keep[idx[counts <= min_neighbors]] = False  # the count includes the point itself
+    keep = inside_box(points_obj, bbox_min, bbox_max, margin_mm)
+    idx = np.flatnonzero(keep)
+    if min_neighbors > 0 and len(idx) > min_neighbors:
+        keep[idx] = has_neighbors(cKDTree(points_obj[idx]), points_obj[idx], radius_mm, min_neighbors)
     return keep
+
+
+def inside_box(points: np.ndarray, bbox_min: np.ndarray, bbox_max: np.ndarray, margin_mm: float) -> np.ndarray:
+    """Mask (M,) of points (M, 3) mm inside the box [bbox_min, bbox_max] grown by margin_mm."""
+    return np.all((points >= bbox_min - margin_mm) & (points <= bbox_max + margin_mm), axis=1)
+
+
+def has_neighbors(tree: cKDTree, query: np.ndarray, radius_mm: float, min_neighbors: int) -> np.ndarray:
+    """Mask (Q,) of query points (members of the tree's cloud) with >= min_neighbors other points within radius."""
+    # at least min_neighbors others within radius <=> the (min_neighbors + 1)-th nearest point, counting the
+    # point itself, lies within radius
+    dist, _ = tree.query(query, k=min_neighbors + 1, distance_upper_bound=radius_mm * (1 + 1e-9))
+    return np.isfinite(dist[:, -1])
+
+
+def sample_inliers(points_obj: np.ndarray, bbox_min: np.ndarray, bbox_max: np.ndarray, config: SegmentConfig,
+                   rng: np.random.Generator) -> np.ndarray | None:
+    """Indices (N,) of config.num_points inlier points, or None when fewer than config.min_visible remain.
+
+    Same result as `remove_outliers` followed by `resample_indices`, but the neighbour test runs only on as many
+    randomly ordered candidates as are needed (the tree holds every point in the box).
+    """
+    box = np.flatnonzero(inside_box(points_obj, bbox_min, bbox_max, config.bbox_margin_mm))
+    if len(box) < config.min_visible:
+        return None
+    order = box[rng.permutation(len(box))]
+    if config.min_neighbors <= 0 or len(box) <= config.min_neighbors:
+        kept = order
+    else:
+        tree = cKDTree(points_obj[box])
+        kept_parts, n_kept, start, chunk = [], 0, 0, max(2 * config.num_points, config.min_visible)
+        while start < len(order) and n_kept < config.num_points:
+            cand = order[start:start + chunk]
+            ok = cand[has_neighbors(tree, points_obj[cand], config.radius_mm, config.min_neighbors)]
+            kept_parts.append(ok)
+            n_kept += len(ok)
+            start += len(cand)
+        kept = np.concatenate(kept_parts)
+        if start < len(order) and n_kept >= config.num_points:
+            kept = kept[:config.num_points]
+        elif len(kept) < config.min_visible:
+            return None
+    if len(kept) >= config.num_points:
+        return kept[:config.num_points]
+    return kept[resample_indices(len(kept), config.num_points, rng)]
 
 
 def resample_indices(n_available: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -203,19 +246,18 @@ def extract_image(rec: ImageRecord, config: SegmentConfig, infos: dict[int, Any]
         info = infos[gt.obj_id]
         pc = backproject(depth[vs, us], rec.K, us, vs)
         po = inverse_transform_points(pc, gt.R, gt.t)
-        keep = remove_outliers(po, info.min_xyz, info.max_xyz, config.bbox_margin_mm, config.radius_mm,
-                               config.min_neighbors)
-        if keep.sum() < config.min_visible:
-            skipped[gi] = f"{int(keep.sum())} points left after outlier removal < {config.min_visible}"
+        sel = sample_inliers(po, info.min_xyz, info.max_xyz, config,
+                             instance_rng(config.seed, rec.scene_id, rec.im_id, gi))
+        if sel is None:
+            skipped[gi] = f"fewer than {config.min_visible} points left after outlier removal"
             continue
         if rgb is None:
             rgb = rec.rgb()
             if rgb.shape[:2] != depth.shape:
                 raise DataError(rec.rgb_path(), f"colour image is {rgb.shape[1::-1]} but depth is {depth.shape[::-1]}")
-        po, cols = po[keep], rgb[vs[keep], us[keep]].astype(np.float32) / 255.0
-        sel = resample_indices(len(po), config.num_points, instance_rng(config.seed, rec.scene_id, rec.im_id, gi))
+        po, cols = po[sel], rgb[vs[sel], us[sel]].astype(np.float32) / 255.0
         vf = rec.gt_infos[gi].visib_fract if rec.gt_infos is not None else -1.0
-        rows.append(dict(points=po[sel].astype(np.float32), colors=cols[sel], obj_id=gt.obj_id, gt_id=gi,
+        rows.append(dict(points=po.astype(np.float32), colors=cols, obj_id=gt.obj_id, gt_id=gi,
                          R=gt.R, t=gt.t, n_visible=len(vs), visib_fract=vf))
     n = len(rows)
     seg = SegmentSet(

@@ -34,7 +34,8 @@ def make_segments(spec: dict[int, int], n_pts: int = 60) -> SegmentSet:
     n = len(obj)
     K = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
     return SegmentSet(points=np.array(pts, np.float32), colors=np.zeros((n, n_pts, 3), np.float32),
-                      obj_ids=np.array(obj, np.int32), scene_ids=np.zeros(n, np.int32), im_ids=np.arange(n, dtype=np.int32),
+                      obj_ids=np.array(obj, np.int32), scene_ids=np.zeros(n, np.int32),
+                      im_ids=np.arange(n, dtype=np.int32),
                       gt_ids=np.zeros(n, np.int32), R_m2c=np.array(Rs), t_m2c=np.array(ts, float),
                       K=np.repeat(K[None], n, 0), n_visible=np.full(n, n_pts, np.int32),
                       visib_fract=np.ones(n, np.float32))

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from keygnet.bop.dataset import BopDataset, Target
 from keygnet.cli import main
-from keygnet.metrics import (Bop19Config, PoseEstimate, add, estimates_from_gt, evaluate_bop19, symmetric_obj_ids,
+from keygnet.metrics import (Bop19Config, add, estimates_from_gt, evaluate_bop19, symmetric_obj_ids,
                              symmetry_transformations, vocap, write_results)
 from keygnet.metrics.bop_score import assign_errors, dataset_key, greedy_match, gt_validity
 
@@ -27,19 +27,9 @@ def lmo_gt(lmo):
 
 
 @pytest.fixture(scope="module")
-def synth(request, tmp_path_factory):
-    """The shared synthetic BOP dataset (conftest's synth_root) or, while there is none, a tiny one made here."""
-    try:
-        return BopDataset(request.getfixturevalue("synth_root"))
-    except pytest.FixtureLookupError:
-        pass
-    from keygnet.bop.synth import SynthConfig, generate_dataset
-    root = tmp_path_factory.mktemp("synth") / "synth"
-    # seed 1: a can and a cone (continuous symmetries), a box (discrete) and the real ape
-    cfg = SynthConfig(scenes=1, images=2, seed=1, objects=("can", "cone", "box", "mug", "1"), splits=("test",),
-                      min_objects=3, max_objects=4)
-    generate_dataset(root, cfg, workers=1, progress=False)
-    return BopDataset(root)
+def synth(synth_root):
+    """conftest's synthetic BOP dataset: LM-O models, a can (continuous symmetry), a box (discrete), a mug."""
+    return BopDataset(synth_root)
 
 
 # ------------------------------------------------------------------ whole evaluations
@@ -69,9 +59,9 @@ def test_gt_as_estimates_scores_one_on_synthetic_scenes(synth):
             tc = sym["offset"] - Rc @ sym["offset"]
             e = replace(e, R=e.R @ Rc, t=e.R @ tc + e.t)
         turned.append(e)
-    if cont & {e.obj_id for e in ests}:
-        s = evaluate_bop19(synth, turned, config=Bop19Config(errors=("mssd", "mspd")))
-        assert s["ar_mssd"] == s["ar_mspd"] == 1.0
+    assert cont & {e.obj_id for e in ests}, "the synthetic test split should hold an object with a continuous symmetry"
+    s = evaluate_bop19(synth, turned, config=Bop19Config(errors=("mssd", "mspd")))
+    assert s["ar_mssd"] == s["ar_mspd"] == 1.0
 
 
 def test_flipped_eggbox_still_scores_one_on_mssd(lmo, lmo_gt):

@@ -79,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
     kpsets = {n: load_keypoints(p, known_obj_ids=known) for n, p in zip(names, args.keypoints)}
     result = analyze(kpsets, segments, args.vote, ds.models_info if ds else None, args.metric,
                      args.max_segments, args.points, args.seed)
-    result.meta.update({"keypoint_files": [str(p) for p in args.keypoints], "segments_file": str(args.segments) if args.segments else f"model_surface:{args.model_surface}",
+    seg_source = str(args.segments) if args.segments else f"model_surface:{args.model_surface}"
+    result.meta.update({"keypoint_files": [str(p) for p in args.keypoints], "segments_file": seg_source,
                         "subset": args.subset, "val_fraction": args.val_fraction,
                         "dataset": str(root) if root else None})
     md, js = result.save(args.out)

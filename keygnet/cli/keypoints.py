@@ -54,7 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--combine", choices=("ratio", "weighted"), default="ratio",
                    help="ratio: min W/D; weighted: min W/w_scale - weight*D/diameter")
     g.add_argument("--weight", type=float, default=1.0, help="dispersion weight for --combine weighted")
-    g.add_argument("--min-dispersion", type=float, default=0.1, help="reject sets with a pair closer than this x diameter")
+    g.add_argument("--min-dispersion", type=float, default=0.1,
+                   help="reject sets with a pair closer than this x diameter")
     p.set_defaults(func=run)
 
 
@@ -102,11 +103,14 @@ def run(args: argparse.Namespace) -> int:
     if seg_source:
         kpset.params["segments"] = seg_source
     save_keypoints(args.out, kpset)
-    print(f"| object | keypoints | min pair / diameter | mean pair / diameter |")
+    print("| object | keypoints | min pair / diameter | mean pair / diameter |")
     print("|---|---:|---:|---:|")
     for obj_id, k in kpset.keypoints.items():
         d = np.linalg.norm(k[:, None] - k[None], axis=-1)[np.triu_indices(len(k), 1)]
         diam = ds.models_info[obj_id].diameter
         print(f"| {obj_id} | {len(k)} | {d.min() / diam:.3f} | {d.mean() / diam:.3f} |")
+    skipped = [o for o in (args.objects or ds.obj_ids) if o not in kpset.keypoints]
+    if skipped:
+        print(f"objects without segments, skipped: {skipped}")
     print(f"wrote {kpset.method} keypoints of {len(kpset.keypoints)} objects to {args.out}")
     return 0

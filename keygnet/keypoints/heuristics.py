@@ -6,12 +6,13 @@ RCVPose's layout and the paper's Fig. 2 vote-distance selection) and the paper's
   keypoint is the sample farthest from the centre and every next one maximises the distance to the centre and to
   the keypoints chosen so far. The centre itself is not returned unless appended (PVNet / PVN3D use 8 + centre).
 - `bbox`: the 8 corners of the axis-aligned box (models_info) or of an oriented box (principal axes of the surface,
-  computed exactly from the triangles, or trimesh's minimum-volume box), scaled about the box centre or the model origin; corner order is PVNet's
-  (x slowest, then y, then z; min before max) in the box's own axes. RCVPose's `Outside9.npy` layout is row 0 the box
-  centre and rows 1-8 the oriented corners x2 about the origin (its 3 keypoints are rows 1-3).
-- `select_corners`: the k corners (3 by default) whose votes on segments have the minimum (or maximum) mean pairwise
+  computed exactly from the triangles, or trimesh's minimum-volume box), scaled about the box centre or the model
+  origin; corner order is PVNet's (x slowest, then y, then z; min before max) in the box's own axes. RCVPose's
+  `Outside9.npy` layout is row 0 the box centre and rows 1-8 the oriented corners x2 about the origin (its 3
+  keypoints are rows 1-3).
+- `select_subset`: the k corners (3 by default) whose votes on segments have the minimum (or maximum) mean pairwise
   distance, by exhaustive search over the C(8, k) subsets (the paper's Fig. 2).
-- `random_search`: the paper's supplementary classical baseline (see RandomSearchConfig for the exact rule).
+- `make_random_set`: the paper's supplementary classical baseline (see RandomSearchConfig for the exact rule).
 """
 
 from __future__ import annotations
@@ -424,7 +425,8 @@ def make_random_set(ds: Any, num: int, segments: Any, obj_ids: list[int] | None 
         kps[obj_id] = np.vstack([k, box.center[None]]) if append_center else k
         centers[obj_id] = box.center.tolist()
         info_out[obj_id] = {"score": float(score[best]), "vote_distance": float(w[best]),
-                            "dispersion_mean_mm": float(dist[best].mean()), "dispersion_min_mm": float(dist[best].min()),
+                            "dispersion_mean_mm": float(dist[best].mean()),
+                            "dispersion_min_mm": float(dist[best].min()),
                             "valid_candidates": int(ok.sum())}
     return KeypointSet(kps, method=f"random-{config.region}", vote_type=vote_type, seed=seed, dataset=str(ds.root),
                        params={**config.to_json(), "metric": metric, "center_appended": append_center,

@@ -7,7 +7,8 @@ no autograd). Model points are (N, 3) mm in the model frame, or a `ModelPoints` 
 Exact rewrites, not approximations:
 - ADD: mean_i |(R_e - R_g) p_i + (t_e - t_g)|.
 - ADI / ADD-S: the nearest-neighbour distance is rigid-invariant, so the GT-posed points are moved into the
-  estimate's model frame and queried against one KD-tree of the model points built once per model.
+  estimate's model frame and queried against one KD-tree of the model points built once per model (for an
+  orthonormal R_e, see _ORTHO_TOL; other estimates take BOP's per-pose tree).
 - MSSD: |A p + b| is convex in p, so its maximum over the points is reached on their convex hull; the squared
   distance is a quadratic form in p, evaluated for all (pose, symmetry) pairs by one matrix product.
 - MSSD / MSPD: the minimum over symmetries prunes, exactly, every symmetry whose maximum over a subset of the

@@ -1,0 +1,93 @@
+"""Direct optimisation of keypoint coordinates: lowers the loss from every start, stays in the bound, is seeded,
+solves each object independently (joint == alone), and the dispersion weight trades vote distance for spread."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from keygnet.bop.dataset import BopDataset
+from keygnet.keypoints.io import load_keypoints
+from keygnet.model.keygnet import ObjectFrames
+from keygnet.optimize import OptimizeConfig, initial_sets, optimize_keypoints
+from keygnet.train.loss import LossConfig, keygnet_loss
+from keygnet_tiny import make_dataset, make_segments
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = make_dataset(tmp_path_factory.mktemp("opt") / "ds")
+    seg = make_segments(root, per_object=8, points=48)
+    return BopDataset(root), seg, root
+
+
+def cfg(w=0.3, steps=60, **kw):
+    return OptimizeConfig(num_keypoints=3, loss=LossConfig(dispersion_weight=w), steps=steps, lr=0.05,
+                          random_starts=2, max_segments=8, points=48, **kw)
+
+
+def object_loss(ds, seg, obj, kps, c):
+    """The objective recomputed independently: mean over the object's segments of the per-segment loss."""
+    s = seg.of_object(obj)
+    pts = torch.as_tensor(s.points, dtype=torch.float64)
+    d = ds.models_info[obj].diameter
+    unit = torch.full((len(s),), d / 2, dtype=torch.float64)
+    k = torch.as_tensor(np.asarray(kps), dtype=torch.float64).expand(len(s), -1, -1)
+    lc = LossConfig(**{**c.loss.to_dict(), "gp_lambda": 0.0})
+    return float(keygnet_loss(k, pts, unit, 2 * unit, lc, c.alpha, c.beta).total)
+
+
+def test_optimisation_lowers_the_loss_from_every_start_and_respects_the_bound(tiny):
+    ds, seg, _ = tiny
+    c = cfg()
+    res = optimize_keypoints(ds, seg, c)
+    frames = ObjectFrames.from_models_info(ds.models_info)
+    starts = initial_sets(ds, [1, 2], c, seg, frames)
+    assert set(res.chosen.values()) <= set(starts)
+    for j, o in enumerate([1, 2]):
+        final = object_loss(ds, seg, o, res.keypoints[o], c)
+        assert abs(final - res.losses[o][res.chosen[o]]) < 1e-4  # the reported loss is the objective
+        for name, kp in starts.items():
+            assert final < object_loss(ds, seg, o, kp[o], c)  # better than every start, inside or outside
+        r = frames.index([o])[0]
+        dist = np.linalg.norm(res.keypoints[o] - frames.centers[r], axis=1)
+        assert np.all(dist < c.bound_radius * frames.half_diagonals[r])
+    assert res.history[-1] < res.history[0]
+
+
+def test_seeded_and_objects_are_independent(tiny):
+    ds, seg, _ = tiny
+    a = optimize_keypoints(ds, seg, cfg(steps=30))
+    b = optimize_keypoints(ds, seg, cfg(steps=30))
+    alone = optimize_keypoints(ds, seg, cfg(steps=30), obj_ids=[2])
+    for o in (1, 2):
+        assert np.array_equal(a.keypoints[o], b.keypoints[o])
+    assert np.allclose(alone.keypoints[2], a.keypoints[2], atol=1e-4)
+
+
+def test_dispersion_weight_trades_vote_distance_for_spread(tiny):
+    ds, seg, _ = tiny
+    lo = optimize_keypoints(ds, seg, cfg(w=0.01, steps=150))
+    hi = optimize_keypoints(ds, seg, cfg(w=3.0, steps=150))
+    for o in (1, 2):
+        d = ds.models_info[o].diameter
+        spread = lambda k: min(np.linalg.norm(k[i] - k[j]) for i, j in ((0, 1), (0, 2), (1, 2))) / d  # noqa: E731
+        assert spread(hi.keypoints[o]) > spread(lo.keypoints[o])
+        vote_only = OptimizeConfig(num_keypoints=3, loss=LossConfig(dispersion_weight=0.0))
+        assert object_loss(ds, seg, o, lo.keypoints[o], vote_only) < object_loss(ds, seg, o, hi.keypoints[o],
+                                                                                   vote_only)
+
+
+def test_cli_writes_a_valid_keypoint_file(tiny, tmp_path):
+    from keygnet.cli import main
+
+    _, seg, root = tiny
+    seg.save(tmp_path / "seg.npz")
+    rc = main(["optimize", "--segments", str(tmp_path / "seg.npz"), "--vote", "radial", "--num-keypoints", "3",
+               "--out", str(tmp_path / "kp.json"), "--steps", "5", "--init", "fps", "random", "--random-starts", "1",
+               "--max-segments", "4", "--points", "32", "--dispersion-weight", "0.5"])
+    assert rc == 0
+    kp = load_keypoints(tmp_path / "kp.json", [1, 2])
+    assert kp.method == "optimize" and kp.vote_type == "radial" and kp.obj_ids == [1, 2]
+    assert kp.params["loss"]["dispersion_weight"] == 0.5
