@@ -43,6 +43,7 @@ class OptimizeConfig:
     bound_radius: float = 2.0
     max_segments: int = 128  # per object (seeded subset)
     points: int = 256  # per segment (seeded subset)
+    fps_samples: int = 100_000  # surface samples of the FPS start
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -77,17 +78,17 @@ def initial_sets(ds, obj_ids: Sequence[int], config: OptimizeConfig, segments: S
     k = config.num_keypoints
     out: dict[str, dict[int, np.ndarray]] = {}
     if "fps" in config.inits:
-        out["fps"] = dict(make_fps_set(ds, k, list(obj_ids), seed=config.seed).keypoints)
+        out["fps"] = dict(make_fps_set(ds, k, list(obj_ids), samples=config.fps_samples, seed=config.seed).keypoints)
     if "bbox" in config.inits:
         if k < 8 and segments is not None:
             kp = make_bbox_set(ds, k, list(obj_ids), select="min", segments=segments,
                                vote_type=config.loss.vote_type, max_segments=config.max_segments,
-                               points=config.points, seed=config.seed)
+                               points=config.points, seed=config.seed, samples=config.fps_samples)
         else:
-            kp = make_bbox_set(ds, min(k, 8), list(obj_ids))
+            kp = make_bbox_set(ds, min(k, 8), list(obj_ids), samples=config.fps_samples)
         sets = dict(kp.keypoints)
         if k > 8:  # pad with FPS keypoints
-            fps = make_fps_set(ds, k - 8, list(obj_ids), seed=config.seed).keypoints
+            fps = make_fps_set(ds, k - 8, list(obj_ids), samples=config.fps_samples, seed=config.seed).keypoints
             sets = {o: np.vstack([sets[o], fps[o]]) for o in sets}
         out["bbox"] = sets
     if "random" in config.inits:

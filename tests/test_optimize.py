@@ -24,7 +24,7 @@ def tiny(tmp_path_factory):
 
 def cfg(w=0.3, steps=60, **kw):
     return OptimizeConfig(num_keypoints=3, loss=LossConfig(dispersion_weight=w), steps=steps, lr=0.05,
-                          random_starts=2, max_segments=8, points=48, **kw)
+                          random_starts=2, max_segments=8, points=48, fps_samples=2000, **kw)
 
 
 def object_loss(ds, seg, obj, kps, c):
@@ -74,7 +74,7 @@ def test_dispersion_weight_trades_vote_distance_for_spread(tiny):
         d = ds.models_info[o].diameter
         spread = lambda k: min(np.linalg.norm(k[i] - k[j]) for i, j in ((0, 1), (0, 2), (1, 2))) / d  # noqa: E731
         assert spread(hi.keypoints[o]) > spread(lo.keypoints[o])
-        vote_only = OptimizeConfig(num_keypoints=3, loss=LossConfig(dispersion_weight=0.0))
+        vote_only = OptimizeConfig(num_keypoints=3, loss=LossConfig(dispersion_weight=0.0), fps_samples=2000)
         assert object_loss(ds, seg, o, lo.keypoints[o], vote_only) < object_loss(ds, seg, o, hi.keypoints[o],
                                                                                    vote_only)
 

@@ -86,6 +86,20 @@ def test_oracle_noise_grows_with_distance(lmo):
     assert r_err[far].mean() > 1.5 * r_err[near].mean()
 
 
+def test_shared_noise_is_common_to_the_voters_of_a_keypoint(lmo):
+    seg, *_ = lmo
+    kps = _keypoints(lmo, "offset")
+    pc = segment_points_camera(seg)[:1]
+    kc = gt_keypoints_camera(seg, kps)[:1]
+    one = noisy_votes("offset", pc, kc, None, OracleConfig(noise_mm=3.0, shared=1.0), np.random.default_rng(0))
+    voted = pc[:, None] + one  # (1, K, N, 3): every voter points at the same displaced keypoint
+    np.testing.assert_allclose(voted.std(axis=2), 0.0, atol=1e-9)
+    assert np.linalg.norm(voted[0, :, 0] - kc[0], axis=-1).mean() > 1.0
+    half = noisy_votes("offset", pc, kc, None, OracleConfig(noise_mm=3.0, shared=0.5), np.random.default_rng(0))
+    spread = (pc[:, None] + half).std(axis=2).mean()
+    assert spread == pytest.approx(3.0 * np.sqrt(0.5), rel=0.1)
+
+
 def test_oracle_outliers_fraction_and_seeding(lmo):
     seg, *_ = lmo
     kps = _keypoints(lmo, "vector")

@@ -58,6 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--out", type=Path, required=True, help="results CSV")
     q.add_argument("--noise-mm", type=float, default=0.0, help="oracle: displacement sigma at distance 0 (mm)")
     q.add_argument("--noise-per-100mm", type=float, default=0.0, help="oracle: sigma growth per 100 mm of distance")
+    q.add_argument("--noise-shared", type=float, default=0.0,
+                   help="oracle: fraction of the noise variance shared by all voters of a keypoint (correlated)")
     q.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
     q.add_argument("--resolution-mm", type=float, default=5.0, help="radial: accumulator voxel (RCVPose: 5 mm)")
     q.add_argument("--bandwidth-mm", type=float, default=80.0, help="offset: MeanShift bandwidth (PVN3D 80, FFB6D 40)")
@@ -153,7 +155,8 @@ def run_estimate(args: argparse.Namespace) -> int:
 
         scheme = _scheme(args, load_keypoints(args.keypoints).vote_type if args.scheme is None else args.scheme)
         _, kps = _keypoints(args, ds, scheme)
-        source = OracleVotes(scheme, OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed))
+        source = OracleVotes(scheme, OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed,
+                                                   shared=args.noise_shared))
     missing = sorted(set(seg.object_ids) - set(kps))
     if missing:
         raise ConfigError(f"no keypoints for objects {missing} of the segments")

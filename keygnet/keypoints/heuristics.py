@@ -234,7 +234,7 @@ class RandomSearchConfig:
     over segments of the mean pairwise distance between its keypoints' vote statistics) and its dispersion D (mean
     pairwise keypoint distance, mm). Sets whose closest pair is below `min_dispersion` x diameter are rejected.
     The kept set has the lowest score:
-      combine='ratio'    (default)  W / D  -- no weight to tune; for radial/offset votes W <= D (triangle
+      combine='ratio'    (default)  W / D  -- no weight to tune; with W1 on radial/offset votes W <= D (triangle
                                     inequality), so it lies in [0, 1]: 0 = identical vote distributions;
       combine='weighted'            W / w_scale - weight * D / diameter, w_scale = diameter for mm statistics
                                     and pi for angles.

@@ -6,7 +6,10 @@ k + e_i with e_i ~ N(0, sigma_i^2 I_3) and
 
     sigma_i = noise_mm + noise_per_100mm * ||k - p_i|| / 100      (mm)
 
-so a keypoint far from the visible surface is voted for less precisely, as a regressor would. The vote is then
+so a keypoint far from the visible surface is voted for less precisely, as a regressor would. A fraction
+`shared` of the variance is common to all voters of one keypoint in one segment (e_i = sigma_i (sqrt(shared) z +
+sqrt(1 - shared) z_i), z and z_i standard normal): a regressor's errors are correlated, and independent errors
+alone average out over hundreds of voters (most of all for MeanShift). The vote is then
 the scheme's vote for the displaced keypoint: ||k + e_i - p_i|| (radial), k + e_i - p_i (offset), the unit
 image vector from p_i's pixel to the pixel of k + e_i (vector). A fraction `outlier_fraction` of the voters
 (per segment and keypoint) gets a random vote instead: a radius uniform in [0, 2 max radius], an offset to a
@@ -27,16 +30,20 @@ from .targets import check_scheme, gt_keypoints_camera, gt_votes, segment_points
 
 @dataclass(frozen=True)
 class OracleConfig:
-    """Oracle noise: sigma = noise_mm + noise_per_100mm x distance / 100 mm; outlier_fraction in [0, 1); seed."""
+    """Oracle noise: sigma = noise_mm + noise_per_100mm x distance / 100 mm, its shared (correlated) variance fraction
+    in [0, 1], outlier_fraction in [0, 1); seed."""
 
     noise_mm: float = 0.0
     noise_per_100mm: float = 0.0
     outlier_fraction: float = 0.0
     seed: int = 0
+    shared: float = 0.0
 
     def __post_init__(self) -> None:
         if self.noise_mm < 0 or self.noise_per_100mm < 0:
             raise ValueError("oracle noise must be >= 0")
+        if not 0.0 <= self.shared <= 1.0:
+            raise ValueError(f"shared must be in [0, 1], got {self.shared}")
         if not 0.0 <= self.outlier_fraction < 1.0:
             raise ValueError(f"outlier_fraction must be in [0, 1), got {self.outlier_fraction}")
 
@@ -57,7 +64,10 @@ def noisy_votes(scheme: str, points_cam: np.ndarray, keypoints_cam: np.ndarray, 
     dist = np.linalg.norm(k[:, :, None, :] - p[:, None, :, :], axis=-1)  # (S, K, N)
     if config.noise_mm > 0 or config.noise_per_100mm > 0:
         sigma = noise_sigma(dist, config)
-        k_disp = k[:, :, None, :] + rng.standard_normal((S, Kn, N, 3)) * sigma[..., None]  # (S, K, N, 3)
+        z = rng.standard_normal((S, Kn, N, 3))
+        if config.shared > 0:
+            z = np.sqrt(1.0 - config.shared) * z + np.sqrt(config.shared) * rng.standard_normal((S, Kn, 1, 3))
+        k_disp = k[:, :, None, :] + z * sigma[..., None]  # (S, K, N, 3)
         votes = _votes_displaced(scheme, p, k_disp, K)
     else:
         votes = gt_votes(scheme, p, k, K)

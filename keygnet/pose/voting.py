@@ -156,7 +156,8 @@ def radial_candidates(points: np.ndarray, radii: np.ndarray, config: RadialConfi
     """Candidate positions (M, 3) mm of one keypoint from voters (N, 3) mm and radii (N,) mm, with support (M,) in [0, 1].
 
     Coarse shell accumulator over the box where the voters' balls meet (robust 10%/90% quantiles, padded),
-    non-maximum suppression, a full-resolution accumulator around each coarse peak, then trilateration.
+    non-maximum suppression, a full-resolution accumulator around each coarse peak, then trilateration from it and
+    from its mirror image about the voters' best-fit plane (so both solutions of a near-planar patch are found).
     Support is the fraction of all voters within half a voxel diagonal of the final position's shells.
     """
     rng = np.random.default_rng(config.seed) if rng is None else rng
@@ -188,6 +189,19 @@ def radial_candidates(points: np.ndarray, radii: np.ndarray, config: RadialConfi
     keep = _nms(centres[peaks], counts[peaks].astype(float), min_sep, config.candidates + 1)
     cands, supports = [], []
     half_fine = 0.5 * np.sqrt(3.0) * res
+    # the patch plane (voters' centroid and least principal axis): a near-planar patch leaves each keypoint's
+    # shells meeting twice, mirrored about it, so every refined peak also seeds a refinement from its mirror image
+    centroid = p.mean(0)
+    normal = np.linalg.svd(p - centroid, full_matrices=False)[2][2]
+
+    def support(x: np.ndarray) -> float:
+        return float(np.mean(np.abs(np.linalg.norm(x[None, :] - p, axis=1) - r) <= half_fine))
+
+    def refine(x: np.ndarray) -> np.ndarray:
+        if config.refine:
+            x, _ = trilaterate(p, r, x, config.refine_iterations, float(config.inlier_mm))
+        return x
+
     for c in centres[peaks[keep]]:
         if coarse > res:
             fc, _ = _grid(c - coarse - res, c + coarse + res, res)
@@ -195,11 +209,11 @@ def radial_candidates(points: np.ndarray, radii: np.ndarray, config: RadialConfi
             best = fc[int(np.argmax(fcounts))]
         else:
             best = c
-        if config.refine:
-            best, _ = trilaterate(p, r, best, config.refine_iterations, float(config.inlier_mm))
-        dist = np.linalg.norm(best[None, :] - p, axis=1)
-        cands.append(best)
-        supports.append(float(np.mean(np.abs(dist - r) <= half_fine)))
+        best = refine(best)
+        mirror = refine(best - 2.0 * np.dot(best - centroid, normal) * normal)
+        for x in (best, mirror):
+            cands.append(x)
+            supports.append(support(x))
     cands_a, sup_a = np.array(cands), np.array(supports)
     # refined peaks may have converged onto each other: merge again at the final resolution
     keep = _nms(cands_a, sup_a, max(2.0 * res, 0.5 * min_sep), config.candidates)
