@@ -37,6 +37,7 @@ class OptimizeConfig:
     random_starts: int = 4
     steps: int = 300
     lr: float = 0.05
+    lr_final: float = 0.005  # cosine decay from lr to lr_final
     alpha: float = 0.3  # the schedule's final phase
     beta: float = 0.7
     bound: str = "sphere"
@@ -100,9 +101,12 @@ def initial_sets(ds, obj_ids: Sequence[int], config: OptimizeConfig, segments: S
                 v = rng.normal(size=(k, 3))
                 v /= np.linalg.norm(v, axis=1, keepdims=True)
                 rad = rng.random((k, 1)) ** (1 / 3)
-                radius = config.bound_radius * frames.half_diagonals[r] if config.bound == "sphere" \
-                    else frames.diameters[r] / 2
-                sets[o] = frames.centers[r] + 0.9 * radius * rad * v
+                if config.bound == "box":
+                    sets[o] = frames.centers[r] + 0.9 * config.bound_radius * frames.half_sizes[r] * rng.uniform(-1, 1, (k, 3))
+                else:
+                    radius = config.bound_radius * frames.half_diagonals[r] if config.bound == "sphere" \
+                        else frames.diameters[r] / 2
+                    sets[o] = frames.centers[r] + 0.9 * radius * rad * v
             out[f"random{s}"] = sets
     return out
 
@@ -116,8 +120,13 @@ def _subset(seg: SegmentSet, max_segments: int, points: int, seed: int) -> tuple
 
 
 def optimize_keypoints(ds, segments: SegmentSet, config: OptimizeConfig, obj_ids: Sequence[int] | None = None,
-                       device: str = "cpu", progress: bool = False) -> OptimizeResult:
-    """Minimise the loss over each object's keypoints on its segments (see the module docstring)."""
+                       device: str = "cpu", progress: bool = False,
+                       extra_starts: dict[str, dict[int, np.ndarray]] | None = None) -> OptimizeResult:
+    """Minimise the loss over each object's keypoints on its segments (see the module docstring).
+
+    extra_starts {name: {obj_id: (K, 3) mm}} are added to the configured starts (e.g. the solution at the previous
+    dispersion weight of a sweep: a continuation path).
+    """
     from tqdm import tqdm
 
     dev = torch.device(device)
@@ -127,14 +136,18 @@ def optimize_keypoints(ds, segments: SegmentSet, config: OptimizeConfig, obj_ids
     if not ids:
         raise ConfigError("no object has segments to optimise its keypoints on")
     starts = initial_sets(ds, ids, config, segments, frames)
+    for name, sets in (extra_starts or {}).items():
+        if all(o in sets for o in ids):
+            starts[name] = sets
     names = list(starts)
     n_obj, n_st, k = len(ids), len(names), config.num_keypoints
     rows = frames.index(ids)
     centers = torch.as_tensor(frames.centers[rows], dtype=torch.float32, device=dev)
-    radii = torch.as_tensor(config.bound_radius * frames.half_diagonals[rows], dtype=torch.float32, device=dev)
+    radii = torch.as_tensor(frames.bound_scales(config.bound, config.bound_radius)[rows] if config.bound != "none"
+                            else np.ones((len(rows), 3)), dtype=torch.float32, device=dev)
     scale = frames.dataset_scale
     init = np.stack([np.stack([np.asarray(starts[s][o], float)[:k] for o in ids]) for s in names])  # (S, O, K, 3)
-    c_rep, r_rep = centers.repeat(n_st, 1), radii.repeat(n_st)
+    c_rep, r_rep = centers.repeat(n_st, 1), radii.repeat(n_st, 1)
     raw0 = raw_from_keypoints(torch.as_tensor(init, dtype=torch.float32, device=dev).view(-1, k, 3), config.bound,
                               c_rep, r_rep, scale)
     raw = raw0.clone().requires_grad_(True)  # (S*O, K, 3), start-major
@@ -154,6 +167,7 @@ def optimize_keypoints(ds, segments: SegmentSet, config: OptimizeConfig, obj_ids
     diam = torch.as_tensor(frames.diameters[rows], dtype=torch.float32, device=dev)
     unit_obj = diam / 2 if config.loss.units == "object" else torch.full_like(diam, scale)
     counts = torch.bincount(own, minlength=n_obj).to(torch.float32)
+    half = torch.as_tensor(frames.half_sizes[rows], dtype=torch.float32, device=dev)
     # every (start, segment) pair: segment s of object own[s] under start st -> problem row st * O + own[s]
     prob = (torch.arange(n_st, device=dev)[:, None] * n_obj + own[None, :]).reshape(-1)
     seg_of = torch.arange(m, device=dev).repeat(n_st)
@@ -165,13 +179,17 @@ def optimize_keypoints(ds, segments: SegmentSet, config: OptimizeConfig, obj_ids
         kps = keypoints_from_raw(raw_t, config.bound, c_rep, r_rep, scale)  # (S*O, K, 3)
         terms = keygnet_loss(kps[prob], P[seg_of], unit_obj[own][seg_of], diam[own][seg_of], loss_cfg,
                              config.alpha, config.beta, R[seg_of] if needs_pose else None,
-                             T[seg_of] if needs_pose else None, KK[seg_of] if needs_pose else None)
+                             T[seg_of] if needs_pose else None, KK[seg_of] if needs_pose else None,
+                             half_sizes=half[own][seg_of])
         per = torch.zeros(n_st * n_obj, device=dev).index_add(0, prob, terms.per_segment)
         return per / counts.repeat(n_st)
 
     opt = torch.optim.Adam([raw], lr=config.lr)
     history = []
-    for _ in tqdm(range(config.steps), desc="optimize", unit="step", disable=not progress):
+    for step in tqdm(range(config.steps), desc="optimize", unit="step", disable=not progress):
+        frac = step / max(config.steps - 1, 1)
+        for g in opt.param_groups:
+            g["lr"] = config.lr_final + 0.5 * (config.lr - config.lr_final) * (1 + np.cos(np.pi * frac))
         opt.zero_grad(set_to_none=True)
         per = losses(raw)
         per.sum().backward()

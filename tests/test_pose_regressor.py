@@ -1,4 +1,5 @@
-"""Vote regressor: training reduces the loss, SISO/MIMO shapes, units, checkpoints, resume, save/load."""
+"""Vote regressor: training reduces the loss, SISO/MIMO shapes, units, target standardisation, augmentation,
+normals, schedule, checkpoints, resume, save/load, presets, time to a validation error."""
 
 from __future__ import annotations
 
@@ -7,13 +8,17 @@ import pytest
 import torch
 
 from keygnet.errors import ConfigError
-from keygnet.geometry import random_rotations
-from keygnet.pose.regressor import (PointVoteNet, RegressorConfig, VoteRegressor, dataset_scale, denormalise_votes,
-                                    normalise_votes, train_regressor)
+from keygnet.geometry import axis_angle_to_matrix
+from keygnet.pose.augment import point_subsets, roll_about_optical_axis, roll_matrices
+from keygnet.pose.regressor import (PRESETS, PointVoteNet, RegressorConfig, VoteRegressor, _batch, _prepare,
+                                    constant_baseline_error, dataset_scale, fit_target_stats, lr_factor,
+                                    network_inputs, regressor_preset, segment_normals, time_to_error,
+                                    train_regressor, vote_error)
 from keygnet.pose.targets import gt_keypoints_camera, gt_votes, segment_points_camera
 from keygnet.segments import SegmentSet
 
 N_PTS = 64
+CPU = torch.device("cpu")
 
 
 @pytest.fixture(autouse=True)
@@ -41,10 +46,9 @@ def tiny_segments(n=12, seed=0):
             c = np.tile([0.2, 0.2, 0.8], (N_PTS, 1))
         pts.append(p)
         cols.append(c)
-    R = random_rotations(n, rng) * 0.0
+    R = np.zeros((n, 3, 3))
     for i in range(n):  # mild rotations so the visible side faces the camera
         a = rng.normal(size=3) * 0.3
-        from keygnet.geometry import axis_angle_to_matrix
         R[i] = axis_angle_to_matrix(a / np.linalg.norm(a), np.linalg.norm(a))
     t = np.column_stack([rng.uniform(-50, 50, (n, 2)), rng.uniform(500, 700, n)])
     K = np.repeat(np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]])[None], n, 0)
@@ -59,20 +63,97 @@ KEYPOINTS = {1: np.array([[0.0, 0, 40], [30, 0, 0], [0, 30, 0], [0.0, 0, 0]]),
 
 def cfg(**kw):
     base = dict(scheme="offset", num_keypoints=4, scale_mm=40.0, widths=(16, 16), global_width=32, head_widths=(32,),
-                embed_dim=4, k=8, train_points=32, batch_size=4, epochs=6, lr=3e-3, lr_schedule="constant")
+                embed_dim=4, k=8, normal_k=8, train_points=32, batch_size=4, epochs=6, lr=3e-3,
+                lr_schedule="constant")
     base.update(kw)
     return RegressorConfig(**base)
 
 
-def test_vote_normalisation_roundtrip():
+@pytest.mark.parametrize("scheme", ["radial", "offset", "vector"])
+@pytest.mark.parametrize("target_norm", ["keypoint", "scale"])
+def test_encode_decode_roundtrip(scheme, target_norm):
     seg = tiny_segments(4)
-    pc = segment_points_camera(seg)
-    kc = gt_keypoints_camera(seg, KEYPOINTS)
+    c = cfg(scheme=scheme, target_norm=target_norm, augment_roll_deg=0.0, color_jitter=0.0)
+    data = _prepare(seg, KEYPOINTS, [1, 2], CPU, c)
+    net = PointVoteNet(c, 2)
+    fit_target_stats(net, data, c)
+    inp, v, oi = _batch(data, np.arange(4), None, c)
+    back = net.decode(net.encode(v, oi, inp.rel), oi, inp.rel)
+    np.testing.assert_allclose(back.numpy(), v.numpy(), rtol=1e-5, atol=1e-3)
+    # the GT votes of _batch are targets.gt_votes of the camera-frame segment
+    ref = gt_votes(scheme, segment_points_camera(seg), gt_keypoints_camera(seg, KEYPOINTS), seg.K)
+    np.testing.assert_allclose(v.numpy(), ref, rtol=1e-4, atol=1e-3)
+
+
+def test_target_stats_are_the_per_object_keypoint_mean_and_std():
+    seg = tiny_segments(8)
+    for scheme, residual in (("radial", False), ("offset", True), ("offset", False)):
+        c = cfg(scheme=scheme, offset_residual=residual, augment_roll_deg=0.0)
+        data = _prepare(seg, KEYPOINTS, [1, 2], CPU, c)
+        net = PointVoteNet(c, 2)
+        fit_target_stats(net, data, c)  # all 64 points (stats use up to 128), no roll: exact
+        pc, kc = segment_points_camera(seg), gt_keypoints_camera(seg, KEYPOINTS)
+        for o in (0, 1):
+            m = seg.obj_ids == (o + 1)
+            g = gt_votes(scheme, pc[m], kc[m], seg.K[m])  # (S, K, N[, 3])
+            if scheme == "radial":
+                g = g[..., None]
+            elif residual:  # k - c: the keypoint relative to the segment centroid
+                g = kc[m][:, :, None, :] - pc[m].mean(1)[:, None, None, :] + 0 * g
+            mean = g.mean(axis=(0, 2))  # (K, D)
+            std = np.sqrt(((g - mean[None, :, None]) ** 2).mean(axis=(0, 2, 3)))
+            np.testing.assert_allclose(net.target_mean[o].numpy(), mean.reshape(-1), rtol=1e-4, atol=1e-3)
+            np.testing.assert_allclose(net.target_std[o].numpy(), std, rtol=1e-4, atol=1e-3)
+    # vectors are regressed raw
+    c = cfg(scheme="vector")
+    net = PointVoteNet(c, 2)
+    fit_target_stats(net, _prepare(seg, KEYPOINTS, [1, 2], CPU, c), c)
+    assert float(net.target_mean.abs().max()) == 0.0 and float((net.target_std - 1).abs().max()) == 0.0
+
+
+def test_roll_augmentation_equals_the_rolled_scene():
+    """Rolling points and keypoints about the optical axis gives the votes of the same scene with the pose Rz (R, t)."""
+    seg = tiny_segments(4)
+    pc = torch.as_tensor(segment_points_camera(seg))
+    kc = torch.as_tensor(gt_keypoints_camera(seg, KEYPOINTS))
+    ang = torch.tensor([0.3, -1.2, 2.5, 3.1], dtype=torch.float64)
+    p2, k2 = roll_about_optical_axis(pc, kc, ang)
+    Rz = roll_matrices(ang).numpy()
+    np.testing.assert_allclose(Rz @ Rz.transpose(0, 2, 1), np.repeat(np.eye(3)[None], 4, 0), atol=1e-12)
+    rolled = seg.subset(np.arange(4))
+    rolled.R_m2c = Rz @ seg.R_m2c
+    rolled.t_m2c = np.einsum("sij,sj->si", Rz, seg.t_m2c)
+    np.testing.assert_allclose(p2.numpy(), segment_points_camera(rolled), atol=1e-9)
     for scheme in ("radial", "offset", "vector"):
-        c = cfg(scheme=scheme)
-        v = torch.as_tensor(gt_votes(scheme, pc, kc, seg.K), dtype=torch.float32)
-        back = denormalise_votes(normalise_votes(v, c), c)
-        np.testing.assert_allclose(back.numpy(), v.numpy(), rtol=1e-5, atol=1e-4)
+        a = gt_votes(scheme, p2.numpy(), k2.numpy(), seg.K)
+        b = gt_votes(scheme, segment_points_camera(rolled), gt_keypoints_camera(rolled, KEYPOINTS), seg.K)
+        np.testing.assert_allclose(a, b, atol=1e-7)
+    np.testing.assert_allclose(gt_votes("radial", p2.numpy(), k2.numpy()), gt_votes("radial", pc.numpy(), kc.numpy()),
+                               atol=1e-9)  # radii do not change
+
+
+def test_segment_normals_of_a_sphere_and_a_plane():
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(400, 3))
+    d[:, 2] = -np.abs(d[:, 2])  # the half facing a camera at the origin
+    centre = np.array([20.0, -10.0, 600.0])
+    sphere = centre + 80.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    plane = np.column_stack([rng.uniform(-50, 50, (400, 2)), np.full(400, 500.0)])
+    nc = segment_normals(torch.as_tensor(np.stack([sphere, plane]), dtype=torch.float32), k=12).numpy()
+    expect = (sphere - centre) / 80.0
+    assert np.degrees(np.arccos(np.clip((nc[0, :, :3] * expect).sum(-1), -1, 1))).max() < 10.0
+    np.testing.assert_allclose(nc[1, :, :3], np.tile([0, 0, -1.0], (400, 1)), atol=1e-4)  # towards the camera
+    assert nc[1, :, 3].max() < 1e-5 and nc[0, :, 3].mean() > 10 * nc[1, :, 3].mean()  # curvature
+
+
+def test_point_subsets_are_distinct_and_seeded():
+    a = point_subsets(np.random.default_rng(3), 5, 50, 20)
+    b = point_subsets(np.random.default_rng(3), 5, 50, 20)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (5, 20) and a.min() >= 0 and a.max() < 50
+    assert all(len(set(r)) == 20 for r in a)
+    full = point_subsets(np.random.default_rng(3), 2, 10, 10)
+    assert all(sorted(r) == list(range(10)) for r in full)
 
 
 @pytest.mark.parametrize("scheme", ["radial", "offset", "vector"])
@@ -81,8 +162,17 @@ def test_a_few_training_steps_reduce_the_loss(scheme):
     res = train_regressor(seg, KEYPOINTS, cfg(scheme=scheme, epochs=10), val=seg, progress=False)
     h = res.history["mimo"]
     assert len(h) == 10 and h[-1]["step"] == 30
-    assert h[-1]["train_loss"] < 0.7 * h[0]["train_loss"]
+    assert h[-1]["train_loss"] < 0.8 * h[0]["train_loss"]
     assert h[-1]["val_err"] < h[0]["val_err"]  # mm (radial, offset) or degrees (vector)
+    assert all(r["elapsed_s"] > 0 and r["cpu_s"] >= 0 for r in h)
+
+
+def test_dgcnn_architecture_trains_too():
+    seg = tiny_segments(8)
+    res = train_regressor(seg, KEYPOINTS, cfg(arch="dgcnn", norm="layer", epochs=8), val=seg, progress=False)
+    h = res.history["mimo"]
+    assert h[-1]["train_loss"] < h[0]["train_loss"]
+    assert res.regressor.predict(seg).shape == (8, 4, N_PTS, 3)
 
 
 def test_siso_and_mimo_shapes_and_units():
@@ -97,12 +187,16 @@ def test_siso_and_mimo_shapes_and_units():
             assert v.shape == (8, 4, N_PTS, *tail)
             if scheme == "vector":
                 np.testing.assert_allclose(np.linalg.norm(v, axis=-1), 1.0, atol=1e-5)
+            else:  # a barely trained net predicts about the standardisation mean: votes of the right size (mm)
+                gt = gt_votes(scheme, segment_points_camera(seg), gt_keypoints_camera(seg, KEYPOINTS), seg.K)
+                assert vote_error(v, gt, scheme) < 2.0 * np.abs(gt).mean() * (3 if scheme == "offset" else 1)
     # same architecture in both modes: SISO nets and the MIMO net with a shared head have the same parameter count
     s = PointVoteNet(cfg(mode="siso"), 1)
     m = PointVoteNet(cfg(mode="mimo"), 1)
     assert sum(p.numel() for p in s.parameters()) == sum(p.numel() for p in m.parameters())
     mp = PointVoteNet(cfg(mode="mimo", head="per_object"), 2)
-    out = mp(torch.randn(3, 20, 8), torch.tensor([0, 1, 1]))
+    c_in = 3 + 3 + 2 + 4
+    out = mp(torch.randn(3, 20, c_in), torch.tensor([0, 1, 1]), torch.randn(3, 3))
     assert out.shape == (3, 20, 4 * 3)
 
 
@@ -115,24 +209,33 @@ def test_prediction_ignores_the_pose_beyond_the_observation():
     other.points = (other.points.astype(np.float64) @ np.diag([-1.0, -1, 1]).T).astype(np.float32)  # rotate 180 about z
     other.R_m2c = other.R_m2c @ np.diag([-1.0, -1, 1])
     np.testing.assert_allclose(reg.predict(other), a, atol=1e-3)
+    # and a segment's votes do not depend on the other segments of the call
+    np.testing.assert_allclose(reg.predict(seg.subset(np.array([2]))), a[2:3], atol=1e-4)
 
 
 def test_checkpoint_resume_reproduces_an_uninterrupted_run(tmp_path):
     seg = tiny_segments(8)
-    c = cfg(epochs=3)
+    c = cfg(epochs=3, lr_schedule="onecycle")
     straight = train_regressor(seg, KEYPOINTS, c, out_dir=tmp_path / "a", progress=False)
     part = train_regressor(seg, KEYPOINTS, c, out_dir=tmp_path / "b", progress=False, max_epochs_this_call=1)
     assert len(part.history["mimo"]) == 1 and (tmp_path / "b" / "mimo" / "checkpoint.pt").is_file()
-    resumed = train_regressor(seg, KEYPOINTS, c, out_dir=tmp_path / "b", progress=False, resume=True)
+    resumed = train_regressor(seg, KEYPOINTS, replace_threads(c), out_dir=tmp_path / "b", progress=False, resume=True)
     assert [r["epoch"] for r in resumed.history["mimo"]] == [1, 2, 3]
     sa = straight.regressor.nets["mimo"].state_dict()
     sb = resumed.regressor.nets["mimo"].state_dict()
     for k in sa:
-        torch.testing.assert_close(sa[k], sb[k])
+        torch.testing.assert_close(sa[k], sb[k], rtol=0, atol=0)
     with pytest.raises(ConfigError, match="other settings"):
         train_regressor(seg, KEYPOINTS, cfg(epochs=3, lr=1e-2), out_dir=tmp_path / "b", progress=False, resume=True)
     fresh = train_regressor(seg, KEYPOINTS, c, out_dir=tmp_path / "b", progress=False)  # no resume: starts over
     assert [r["epoch"] for r in fresh.history["mimo"]] == [1, 2, 3]
+
+
+def replace_threads(c):
+    """The same run with a runtime-only setting changed (threads), which resume accepts."""
+    from dataclasses import replace
+
+    return replace(c, num_threads=1)
 
 
 def test_save_load_roundtrip(tmp_path):
@@ -143,16 +246,26 @@ def test_save_load_roundtrip(tmp_path):
     assert loaded.config == reg.config and loaded.obj_ids == [1, 2]
     np.testing.assert_allclose(loaded.predict(seg), reg.predict(seg), atol=1e-6)
     np.testing.assert_array_equal(loaded.keypoints[2], KEYPOINTS[2])
+    # the standardisation travels with the weights
+    torch.testing.assert_close(loaded.nets["obj_000002"].target_mean, reg.nets["obj_000002"].target_mean)
 
 
-def test_config_errors_are_clear():
+def test_config_errors_and_presets():
     with pytest.raises(ConfigError):
         RegressorConfig(mode="both")
+    with pytest.raises(ConfigError):
+        RegressorConfig(arch="transformer")
     with pytest.raises(ValueError):
         RegressorConfig(scheme="heatmap")
     seg = tiny_segments(4)
     with pytest.raises(ConfigError, match="num_keypoints"):
         train_regressor(seg, KEYPOINTS, cfg(num_keypoints=5), progress=False)
+    assert set(PRESETS) == {"tiny", "small", "paper"}
+    p = regressor_preset("small", scheme="radial", num_keypoints=3, scale_mm=120.0)
+    assert p.scheme == "radial" and p.train_points == PRESETS["small"]["train_points"] and p.scale_mm == 120.0
+    with pytest.raises(ConfigError, match="preset"):
+        regressor_preset("huge")
+    assert RegressorConfig.from_json(p.to_json()) == p
 
 
 def test_dataset_scale_is_the_largest_half_extent(lmo_root):
@@ -160,3 +273,39 @@ def test_dataset_scale_is_the_largest_half_extent(lmo_root):
 
     info = BopDataset(lmo_root).models_info
     assert dataset_scale(info) == pytest.approx(max(float(np.max(i.size_xyz)) for i in info.values()) / 2)
+
+
+def test_onecycle_schedule():
+    c = cfg(lr_schedule="onecycle", warmup=0.1)
+    f = [lr_factor(c, s, 100, 0) for s in range(101)]
+    assert f[0] == pytest.approx(1 / 25) and f[10] == pytest.approx(1.0) and f[100] == pytest.approx(1e-3)
+    assert np.all(np.diff(f[:11]) > 0) and np.all(np.diff(f[10:]) < 0)
+    assert lr_factor(cfg(lr_schedule="cosine"), 50, 100, 0) == pytest.approx(0.5)
+
+
+def test_time_to_error_and_constant_baseline():
+    hist = [{"epoch": 1, "step": 10, "elapsed_s": 1.0, "cpu_s": 1.5, "val_err": 9.0},
+            {"epoch": 2, "step": 20, "elapsed_s": 2.0, "cpu_s": 3.0, "val_err": 4.0},
+            {"epoch": 3, "step": 30, "elapsed_s": 3.0, "cpu_s": 4.5, "val_err": 5.0}]
+    assert time_to_error(hist, 5.0) == {"epoch": 2.0, "step": 20.0, "elapsed_s": 2.0, "cpu_s": 3.0, "val_err": 4.0}
+    assert time_to_error(hist, 1.0) is None
+    seg = tiny_segments(8)
+    for scheme in ("radial", "offset", "vector"):
+        base = constant_baseline_error(seg, seg, KEYPOINTS, scheme)
+        gt = gt_votes(scheme, segment_points_camera(seg), gt_keypoints_camera(seg, KEYPOINTS), seg.K)
+        # the median / mean-direction constant beats a constant of zero offset / zero radius / a fixed direction
+        zero = np.zeros_like(gt) if scheme != "vector" else np.broadcast_to(np.array([1.0, 0.0]), gt.shape)
+        assert 0 < base < vote_error(zero, gt, scheme)
+
+
+def test_network_inputs_are_translation_invariant_in_xyz():
+    seg = tiny_segments(2)
+    c = cfg()
+    p = torch.as_tensor(segment_points_camera(seg), dtype=torch.float32)
+    col = torch.as_tensor(seg.colors)
+    nrm = segment_normals(p, 8)
+    a = network_inputs(p, col, c, nrm)
+    b = network_inputs(p + torch.tensor([5.0, -3.0, 2.0]), col, c, nrm)
+    torch.testing.assert_close(a.x[..., :3], b.x[..., :3])  # centred xyz
+    torch.testing.assert_close(a.rel, b.rel)
+    assert a.x.shape == (2, N_PTS, 12) and a.centroid.shape == (2, 3)

@@ -27,7 +27,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=0.05)
     p.add_argument("--max-segments", type=int, default=128, help="segments per object used (seeded subset)")
     p.add_argument("--points", type=int, default=256, help="points per segment used (seeded subset)")
-    p.add_argument("--bound", choices=("sphere", "none"), default="sphere")
+    p.add_argument("--bound", choices=("sphere", "box", "none"), default="sphere")
     p.add_argument("--bound-radius", type=float, default=2.0, help="in model-box half-diagonals")
     p.add_argument("--objects", type=int, nargs="+", help="only these object ids")
     p.add_argument("--seed", type=int, default=0)

@@ -61,7 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int)
     p.add_argument("--readout", choices=READOUTS, help="per-object keypoints from the model cloud (default), "
                                                        "from the object's segments, or one shared set")
-    p.add_argument("--bound", choices=("sphere", "none"), help="keypoint bound (default sphere)")
+    p.add_argument("--bound", choices=("sphere", "box", "none"), help="keypoint bound (default sphere)")
     p.add_argument("--bound-radius", type=float, help="bound radius in model-box half-diagonals (default 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_loss_arguments(p)

@@ -12,7 +12,7 @@ import numpy as np
 
 
 def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rigid transform dst ~ R src + t: src, dst (..., N, 3) mm, weights (..., N) >= 0 -> R (..., 3, 3), t (..., 3).
+    """Least-squares rigid transform dst ~ R src + t: src, dst (..., N, 3) mm, weights (..., N) -> R (..., 3, 3), t (..., 3).
 
     Horn/Kabsch via the SVD of the weighted cross-covariance; a reflection (det < 0) is turned into the nearest
     proper rotation by flipping the sign of the smallest singular direction (Umeyama's correction).

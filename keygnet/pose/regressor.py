@@ -2,29 +2,43 @@
 
 Input: one segment in the camera frame, i.e. the visible surface of one object instance back-projected from the
 depth inside its visible mask. Segmentation is taken as given (the GT visible mask); the network never sees the
-pose. Per point: xyz centred on the segment's mean point and divided by a dataset-level constant `scale_mm`
+pose. Per point: xyz centred on the segment's mean point c and divided by a dataset-level constant `scale_mm`
 (the estimator does not know the pose, so it cannot centre on the object), rgb in [0, 1] and, optionally, the
-point's viewing ray (x/z, y/z) (the segment's place in the image, which the 2D vector field depends on).
+point's viewing ray (x/z, y/z); per segment (`use_centroid`): the centroid's ray and depth (c_x/c_z, c_y/c_z,
+c_z / 1 m), which enter the global feature.
 
 Output per point and keypoint: radial distance (RCVPose), 3D offset k - p in the camera frame (PVN3D), or 2D
-unit vector towards the keypoint's pixel (PVNet). Radii and offsets are regressed in units of scale_mm and
-returned in mm; vectors are returned normalised. Loss: smooth L1 (beta = `loss_beta`, in those units) between
-predicted and GT votes, averaged over points, keypoints and components.
+unit vector towards the keypoint's pixel (PVNet). The network regresses *standardised* targets: per object and
+keypoint, (target - mean) / std with the mean and std of the training targets (`target_norm="keypoint"`), or
+(target - mean) / scale_mm (`"scale"`); vectors are regressed raw and returned normalised. With
+`offset_residual`, the offset head predicts k - c (the keypoint relative to the segment centroid) and the vote
+is that minus p - c, an exact skip connection: the per-point part of k - p that is a linear function of the input
+costs the network nothing. Losses (`loss`): L1 (PVN3D), smooth L1 (PVNet; beta `loss_beta`) or L2, in the
+standardised units, mean over points, keypoints and components.
 
-Architecture (`PointVoteNet`, a DGCNN-lite for per-point outputs): three EdgeConv layers on the xyz kNN graph
-(k neighbours; EdgeConv, PointLayer and knn come from keygnet.model.dgcnn), a per-point layer to `global_width`,
-max + mean pooling to a global feature, then per point [local features, global feature, object embedding]
-through two per-point layers to the head. LayerNorm throughout, no dropout.
+Architectures (`PointVoteNet`, `arch`):
+- "pointnet" (default; no neighbourhoods, so ~20x cheaper per point than EdgeConv on a CPU): a shared per-point
+  MLP (`widths`, default 64, 128), a per-point layer to `global_width`, max + mean pooling to a global feature
+  (+ the centroid features), then per point [local features, global feature, object embedding] through the
+  per-point `head_widths` (128, 64) to the output (the first head layer is split into a per-point and a
+  per-sample product, so the global part costs one product per segment).
+- "dgcnn": the same with EdgeConv layers (kNN on xyz, k = `k`; keygnet.model.dgcnn) in place of the shared MLP.
+Normalisation `norm`: "batch" (BatchNorm over points and batch, PointNet's), "layer" (LayerNorm per point), "none".
 
 SISO: one network per object, trained on that object's segments. MIMO: one network for all objects, the object
 id entering as a learned embedding (`embed_dim`); with head="per_object" it also has one output head per object
-(the paper's "single network for all keypoints of all objects"), with head="shared" all objects share the head.
-Both use the same architecture and the same budget: `epochs` passes over the network's own training segments
-(or `max_steps` steps), same batch size, same learning-rate schedule.
+(the paper's "single network for all keypoints of all objects"), with head="shared" all objects share the head
+(the target standardisation is per object in both). Both use the same architecture and the same budget: `epochs`
+passes over the network's own training segments (or `max_steps` steps), same batch size, same schedule.
 
-Training: `train_regressor` with a `RegressorConfig`; a checkpoint per network after every epoch
-(`out_dir/<net>/checkpoint.pt`, written atomically) and resume from it (the batch order and point subsets of
-epoch e depend only on (seed, e), so a resumed run reproduces an uninterrupted one); `--device` cpu/cuda/auto.
+Training: `train_regressor` with a `RegressorConfig` (or a preset, `regressor_preset`); Adam with a one-cycle
+(default), cosine, step or constant schedule, per step; augmentation (`keygnet.pose.augment`): a random roll of
+segment and keypoints about the optical axis and colour jitter; a random subset of `train_points` points per
+segment per step. A checkpoint per network after every epoch (`out_dir/<net>/checkpoint.pt`, written
+atomically) and resume from it (batch order, point subsets and augmentation of epoch e depend only on (seed, e),
+so a resumed run reproduces an uninterrupted one); `--device` cpu/cuda/auto. History per epoch: train loss,
+validation loss and vote error (mm, deg for vectors), wall and CPU seconds; `time_to_error` reads off the
+training time to a fixed validation error.
 """
 
 from __future__ import annotations
@@ -33,7 +47,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -43,56 +57,81 @@ from torch import nn
 from .. import version_string
 from ..errors import ConfigError, DataError
 from ..fileio import atomic_path
-from ..model.dgcnn import EdgeConv, PointLayer, global_index, knn
+from ..model.dgcnn import EdgeConv, global_index, knn
 from ..segments import SegmentSet
+from .augment import jitter_colors, point_subsets, roll_about_optical_axis, sample_augmentation
 from .targets import (VOTE_DIMS, check_scheme, gt_keypoints_camera, gt_votes_torch, segment_points_camera,
                       stack_keypoints)
 
 CHECKPOINT_FORMAT = "keygnet-vote-regressor"
+CHECKPOINT_VERSION = 2  # 2: pointnet/dgcnn archs, target standardisation buffers (version 1 files are not readable)
+ARCHS = ("pointnet", "dgcnn")
+NORMS = ("batch", "layer", "none")
+LOSSES = ("l1", "smooth_l1", "l2")
+SCHEDULES = ("onecycle", "cosine", "step", "constant")
+TARGET_NORMS = ("keypoint", "scale")
+#: config keys that do not change what a run computes (beyond float rounding): ignored by the resume check
+RUNTIME_KEYS = ("device", "num_threads", "max_time_s")
 
 
 @dataclass(frozen=True)
 class RegressorConfig:
-    """Vote regressor: scheme, mode (siso/mimo), architecture, training budget and schedule, seed, device."""
+    """Vote regressor: scheme, mode (siso/mimo), architecture, targets, training budget and schedule, seed, device."""
 
     scheme: str = "offset"
     mode: str = "mimo"  # "siso": one network per object; "mimo": one for all (object id as input)
     head: str = "shared"  # mimo only: "shared" head, or "per_object" heads
     num_keypoints: int = 9
     scale_mm: float = 100.0  # dataset-level constant (use dataset_scale: the largest model half-extent)
-    k: int = 16
-    widths: tuple[int, ...] = (64, 64)
+    arch: str = "pointnet"  # pointnet | dgcnn
+    k: int = 16  # dgcnn: neighbours
+    widths: tuple[int, ...] = (64, 128)  # per-point layers before pooling (pointnet MLP / dgcnn EdgeConv)
     global_width: int = 256
     head_widths: tuple[int, ...] = (128, 64)
     embed_dim: int = 16
+    norm: str = "batch"  # batch | layer | none
     use_color: bool = True
     use_rays: bool = True
-    train_points: int = 512  # points per segment per step (random subset); prediction uses all, in chunks of this
-    batch_size: int = 16
-    epochs: int = 20
+    use_centroid: bool = True  # the segment centroid's ray and depth enter the global feature
+    use_normals: bool = True  # per-point surface normal (towards the camera) and curvature from the segment's kNN
+    normal_k: int = 16  # neighbours for the normals (computed once per segment, on all its points)
+    target_norm: str = "keypoint"  # keypoint: per object and keypoint mean/std; scale: mean / scale_mm
+    offset_residual: bool = True  # offset: predict k - c, vote = that - (p - c)
+    loss: str = "l1"  # l1 | smooth_l1 | l2
+    loss_beta: float = 0.1  # smooth_l1 only, standardised units
+    train_points: int = 256  # points per segment per step (random subset); prediction uses all, in chunks of this
+    batch_size: int = 32
+    epochs: int = 30
     max_steps: int | None = None  # stop after this many steps (per network) even within an epoch
-    lr: float = 1e-3
+    lr: float = 3e-3
     weight_decay: float = 0.0
-    lr_schedule: str = "cosine"  # cosine | step | constant
+    lr_schedule: str = "onecycle"  # onecycle | cosine | step | constant (per step)
+    warmup: float = 0.1  # onecycle: fraction of the steps spent warming up from lr / 25
     lr_step_epochs: int = 50
     lr_gamma: float = 0.1
-    loss_beta: float = 0.01
     grad_clip: float = 10.0
+    augment_roll_deg: float = 180.0  # roll of segment + keypoints about the optical axis, uniform in +-this
+    color_jitter: float = 0.1  # colour gain 1 +- this per channel, brightness +- this / 2
     seed: int = 0
     device: str = "cpu"  # cpu | cuda | cuda:N | auto
+    num_threads: int = 0  # torch threads while training (0: leave torch's setting)
+    max_time_s: float | None = None  # stop a network once its training time passes this (not reproducible)
 
     def __post_init__(self) -> None:
         check_scheme(self.scheme)
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "head_widths", tuple(int(w) for w in self.head_widths))
-        if self.mode not in ("siso", "mimo"):
-            raise ConfigError(f"mode must be 'siso' or 'mimo', got {self.mode!r}")
-        if self.head not in ("shared", "per_object"):
-            raise ConfigError(f"head must be 'shared' or 'per_object', got {self.head!r}")
-        if self.lr_schedule not in ("cosine", "step", "constant"):
-            raise ConfigError(f"lr_schedule must be cosine, step or constant, got {self.lr_schedule!r}")
+        choices = {"mode": ("siso", "mimo"), "head": ("shared", "per_object"), "arch": ARCHS, "norm": NORMS,
+                   "loss": LOSSES, "lr_schedule": SCHEDULES, "target_norm": TARGET_NORMS}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
         if self.num_keypoints < 1 or self.scale_mm <= 0 or self.train_points < 8 or self.batch_size < 1:
             raise ConfigError("num_keypoints >= 1, scale_mm > 0, train_points >= 8 and batch_size >= 1 are required")
+        if not self.widths:
+            raise ConfigError("widths needs at least one per-point layer")
+        if not 0.0 <= self.warmup < 1.0:
+            raise ConfigError(f"warmup must be in [0, 1), got {self.warmup}")
 
     @property
     def vote_dim(self) -> int:
@@ -115,6 +154,27 @@ class RegressorConfig:
         return cls(**{k: (tuple(v) if k in ("widths", "head_widths") else v) for k, v in d.items()})
 
 
+#: Named presets (architecture, points, batch, budget); see regressor_preset and docs/pose.md ("Regressor").
+PRESETS: dict[str, dict[str, Any]] = {
+    # CI: seconds on a CPU; checks the chain, learns little
+    "tiny": dict(widths=(32, 64), global_width=128, head_widths=(64,), embed_dim=8, train_points=128,
+                 batch_size=16, max_steps=60, epochs=1000, lr=3e-3),
+    # this 2-core machine: ~5 min for one MIMO network on ~2000 segments (see docs/pose.md for the measurements)
+    "small": dict(widths=(64, 128), global_width=256, head_widths=(128, 64), embed_dim=16, train_points=256,
+                  batch_size=32, max_steps=3000, epochs=1000, lr=3e-3),
+    # a GPU: wider, more points, longer
+    "paper": dict(widths=(64, 128, 256), global_width=1024, head_widths=(256, 128), embed_dim=32,
+                  train_points=1024, batch_size=32, max_steps=30000, epochs=10000, lr=1e-3, device="auto"),
+}
+
+
+def regressor_preset(name: str, **overrides: Any) -> RegressorConfig:
+    """A RegressorConfig from a named preset (tiny, small, paper) with overrides (scheme, num_keypoints, scale_mm, ...)."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown regressor preset {name!r}; expected one of {', '.join(PRESETS)}")
+    return RegressorConfig(**{**PRESETS[name], **overrides})
+
+
 def dataset_scale(models_info: Mapping[int, Any], obj_ids: Sequence[int] | None = None) -> float:
     """The dataset-level normalisation constant (mm): the largest model half-extent max(size_xyz) / 2."""
     ids = list(models_info) if obj_ids is None else [int(o) for o in obj_ids]
@@ -133,51 +193,143 @@ def resolve_device(device: str) -> torch.device:
         raise ConfigError(f"unknown device {device!r}: {exc}") from None
 
 
+class Inputs(NamedTuple):
+    """Network inputs of a batch: per-point features x (B, N, C), p - c (B, N, 3) mm, centroid features (B, 3)."""
+
+    x: torch.Tensor
+    rel: torch.Tensor
+    centroid: torch.Tensor
+
+
+@torch.no_grad()
+def segment_normals(points: torch.Tensor, k: int = 16, chunk: int = 64) -> torch.Tensor:
+    """Per-point unit normals and curvature (S, N, 4) of camera-frame segments (S, N, 3) mm: the smallest principal
+    axis of each point's k nearest neighbours (itself included), oriented towards the camera (n . p < 0), and the
+    surface variation l0 / (l0 + l1 + l2) (0 on a plane)."""
+    S, N, _ = points.shape
+    out = torch.zeros(S, N, 4, dtype=points.dtype, device=points.device)
+    k = min(k, N)
+    for s in range(0, S, chunk):
+        p = points[s:s + chunk].double()
+        idx = knn(p, k)  # (B, N, k)
+        nb = torch.gather(p[:, None].expand(-1, N, -1, -1), 2, idx[..., None].expand(-1, -1, -1, 3))
+        nb = nb - nb.mean(2, keepdim=True)
+        cov = nb.transpose(2, 3) @ nb / k  # (B, N, 3, 3)
+        evals, evecs = torch.linalg.eigh(cov)
+        n = evecs[..., 0]
+        n = torch.where(((n * p).sum(-1, keepdim=True) > 0), -n, n)
+        curv = evals[..., 0] / evals.sum(-1).clamp_min(1e-12)
+        out[s:s + chunk] = torch.cat([n, curv[..., None]], -1).to(points.dtype)
+    return out
+
+
+def network_inputs(points_cam: torch.Tensor, colors: torch.Tensor, config: RegressorConfig,
+                   normals: torch.Tensor | None = None) -> Inputs:
+    """Inputs from camera-frame points (B, N, 3) mm, colours (B, N, 3) in [0, 1] and (use_normals) the
+    `segment_normals` (B, N, 4) of the same points."""
+    centre = points_cam.mean(1, keepdim=True)
+    rel = points_cam - centre
+    parts = [rel / config.scale_mm]
+    if config.use_color:
+        parts.append(colors)
+    if config.use_rays:
+        parts.append(points_cam[..., :2] / points_cam[..., 2:3].clamp_min(1e-6))
+    if config.use_normals:
+        if normals is None:
+            raise ValueError("use_normals: pass the segment normals (segment_normals)")
+        parts.append(normals)
+    c = centre[:, 0]
+    cz = c[:, 2:3].clamp_min(1e-6)
+    centroid = torch.cat([c[:, :2] / cz, cz / 1000.0], -1)
+    return Inputs(torch.cat(parts, -1), rel, centroid)
+
+
+def input_channels(config: RegressorConfig) -> int:
+    """Per-point input channels: xyz (3) + rgb (3) + ray (2) + normal and curvature (4)."""
+    return 3 + (3 if config.use_color else 0) + (2 if config.use_rays else 0) + (4 if config.use_normals else 0)
+
+
+class MLPLayer(nn.Module):
+    """Shared per-point linear layer + norm + LeakyReLU: (B, N, C_in) -> (B, N, C_out)."""
+
+    def __init__(self, c_in: int, c_out: int, norm: str = "batch", slope: float = 0.2):
+        super().__init__()
+        self.lin = nn.Linear(c_in, c_out, bias=norm == "none")
+        self.norm = norm
+        self.bn = nn.BatchNorm1d(c_out) if norm == "batch" else None
+        self.ln = nn.LayerNorm(c_out) if norm == "layer" else None
+        self.slope = slope
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.lin(x)
+        if self.bn is not None:
+            h = self.bn(h.reshape(-1, h.shape[-1])).view_as(h)
+        elif self.ln is not None:
+            h = self.ln(h)
+        return F.leaky_relu(h, self.slope)
+
+
 class PointVoteNet(nn.Module):
-    """Segment points (B, N, C_in) + object index (B,) -> per-point votes (B, N, K * D) in normalised units."""
+    """Segment inputs (B, N, C_in) + object index (B,) -> standardised per-point votes (B, N, K * D).
+
+    Buffers target_mean (objects, K * D) and target_std (objects, K) hold the target standardisation (set from
+    the training data by `fit_target_stats`); `encode` / `decode` convert between votes and network outputs.
+    """
 
     def __init__(self, config: RegressorConfig, num_objects: int):
         super().__init__()
         c = config
         self.config = c
         self.num_objects = max(1, int(num_objects))
-        c_in = 3 + (3 if c.use_color else 0) + (2 if c.use_rays else 0)
-        self.edges = nn.ModuleList()
+        c_in = input_channels(c)
+        self.layers = nn.ModuleList()
         for w in c.widths:
-            self.edges.append(EdgeConv(c_in, w, "layer"))
+            if c.arch == "dgcnn":
+                self.layers.append(EdgeConv(c_in, w, "layer" if c.norm == "layer" else c.norm))
+            else:
+                self.layers.append(MLPLayer(c_in, w, c.norm))
             c_in = w
         local = sum(c.widths)
-        self.point = PointLayer(local, c.global_width, "layer")
-        self.glob = nn.Sequential(nn.Linear(2 * c.global_width, c.global_width), nn.LayerNorm(c.global_width),
-                                  nn.LeakyReLU(0.2))
+        self.point = MLPLayer(local, c.global_width, c.norm)
+        g_in = 2 * c.global_width + (3 if c.use_centroid else 0)
+        self.glob = nn.Sequential(nn.Linear(g_in, c.global_width), nn.LayerNorm(c.global_width), nn.LeakyReLU(0.2))
         self.embed = nn.Embedding(self.num_objects, c.embed_dim) if c.embed_dim > 0 else None
         h0 = c.head_widths[0] if c.head_widths else c.global_width
         # first head layer on [local, global, embedding]: the per-sample part is computed once per sample
         self.head_local = nn.Linear(local, h0, bias=False)
-        self.head_global = nn.Linear(c.global_width + max(c.embed_dim, 0), h0, bias=False)
-        self.head_norm = nn.LayerNorm(h0)
+        self.head_global = nn.Linear(c.global_width + max(c.embed_dim, 0), h0)
         dims = [h0, *c.head_widths[1:]]
-        self.head_layers = nn.ModuleList(PointLayer(dims[i], dims[i + 1], "layer") for i in range(len(dims) - 1))
+        self.head_layers = nn.ModuleList(MLPLayer(dims[i], dims[i + 1], c.norm) for i in range(len(dims) - 1))
         self.heads = self.num_objects if (c.mode == "mimo" and c.head == "per_object") else 1
         self.out_dim = c.num_keypoints * c.vote_dim
         self.out = nn.Linear(dims[-1], self.out_dim * self.heads)
+        with torch.no_grad():  # start near the standardised mean (0): small output weights, zero bias
+            self.out.weight.mul_(0.1)
+            self.out.bias.zero_()
+        self.register_buffer("target_mean", torch.zeros(self.num_objects, self.out_dim))
+        self.register_buffer("target_std", torch.ones(self.num_objects, c.num_keypoints))
 
-    def forward(self, x: torch.Tensor, obj_index: torch.Tensor | None = None) -> torch.Tensor:
-        """x (B, N, C_in): normalised xyz first; obj_index (B,) long, index into the network's objects."""
+    def forward(self, x: torch.Tensor, obj_index: torch.Tensor | None = None,
+                centroid: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, N, C_in): normalised xyz first; obj_index (B,) long into the network's objects; centroid (B, 3)."""
         B, N, _ = x.shape
         if obj_index is None:
             obj_index = torch.zeros(B, dtype=torch.long, device=x.device)
-        gidx = global_index(knn(x[..., :3], self.config.k))
         feats, h = [], x
-        for layer in self.edges:
-            h = layer(h, gidx)
+        gidx = global_index(knn(x[..., :3], self.config.k)) if self.config.arch == "dgcnn" else None
+        for layer in self.layers:
+            h = layer(h, gidx) if gidx is not None else layer(h)
             feats.append(h)
-        local = torch.cat(feats, -1)
+        local = torch.cat(feats, -1) if len(feats) > 1 else feats[0]
         g = self.point(local)
-        g = self.glob(torch.cat([g.amax(1), g.mean(1)], -1))  # (B, global_width)
+        parts = [g.amax(1), g.mean(1)]
+        if self.config.use_centroid:
+            parts.append(torch.zeros(B, 3, device=x.device, dtype=x.dtype) if centroid is None else centroid)
+        g = self.glob(torch.cat(parts, -1))  # (B, global_width)
         if self.embed is not None:
             g = torch.cat([g, self.embed(obj_index)], -1)
-        h = F.leaky_relu(self.head_norm(self.head_local(local) + self.head_global(g)[:, None, :]), 0.2)
+        h = self.head_local(local) + self.head_global(g)[:, None, :]
+        h = F.leaky_relu(h, 0.2)
         for layer in self.head_layers:
             h = layer(h)
         out = self.out(h)
@@ -186,41 +338,49 @@ class PointVoteNet(nn.Module):
             out = out[torch.arange(B, device=x.device), :, obj_index]  # (B, N, out_dim)
         return out
 
+    def _stats(self, obj_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        D = self.config.vote_dim
+        mean = self.target_mean[obj_index]  # (B, K*D)
+        std = self.target_std[obj_index].repeat_interleave(D, dim=1)  # (B, K*D)
+        return mean[:, None, :], std[:, None, :]
 
-def network_inputs(points_cam: torch.Tensor, colors: torch.Tensor, config: RegressorConfig) -> torch.Tensor:
-    """Per-point network input (B, N, C_in) from camera-frame points (B, N, 3) mm and colours (B, N, 3)."""
-    centre = points_cam.mean(1, keepdim=True)
-    parts = [(points_cam - centre) / config.scale_mm]
-    if config.use_color:
-        parts.append(colors)
-    if config.use_rays:
-        parts.append(points_cam[..., :2] / points_cam[..., 2:3].clamp_min(1e-6))
-    return torch.cat(parts, -1)
+    def encode(self, votes: torch.Tensor, obj_index: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
+        """GT votes (B, K, N[, D]) mm / unit -> standardised targets (B, N, K * D); rel = p - c (B, N, 3) mm."""
+        y = _flat_votes(votes, self.config)
+        if self.config.scheme == "offset" and self.config.offset_residual:
+            y = y + rel.repeat(1, 1, self.config.num_keypoints)
+        mean, std = self._stats(obj_index)
+        return (y - mean) / std
+
+    def decode(self, out: torch.Tensor, obj_index: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
+        """Network outputs (B, N, K * D) -> votes (B, K, N[, D]) in mm (radial, offset) or unit vectors (vector)."""
+        mean, std = self._stats(obj_index)
+        y = out * std + mean
+        c = self.config
+        if c.scheme == "offset" and c.offset_residual:
+            y = y - rel.repeat(1, 1, c.num_keypoints)
+        B, N, _ = y.shape
+        v = y.view(B, N, c.num_keypoints, c.vote_dim).permute(0, 2, 1, 3)
+        if c.scheme == "vector":
+            return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        return v[..., 0] if c.scheme == "radial" else v
 
 
-def normalise_votes(votes: torch.Tensor, config: RegressorConfig) -> torch.Tensor:
-    """GT votes (B, K, N[, D]) in mm/unit -> network targets (B, N, K * D)."""
-    if config.scheme != "vector":
-        votes = votes / config.scale_mm
+def _flat_votes(votes: torch.Tensor, config: RegressorConfig) -> torch.Tensor:
+    """Votes (B, K, N[, D]) -> (B, N, K * D)."""
     if votes.dim() == 3:
         votes = votes[..., None]
     B, K, N, D = votes.shape
     return votes.permute(0, 2, 1, 3).reshape(B, N, K * D)
 
 
-def denormalise_votes(out: torch.Tensor, config: RegressorConfig) -> torch.Tensor:
-    """Network outputs (B, N, K * D) -> votes (B, K, N[, D]) in mm (radial, offset) or unit vectors (vector)."""
-    B, N, _ = out.shape
-    v = out.view(B, N, config.num_keypoints, config.vote_dim).permute(0, 2, 1, 3)
-    if config.scheme == "vector":
-        return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-    v = v * config.scale_mm
-    return v[..., 0] if config.scheme == "radial" else v
-
-
 def vote_loss(pred: torch.Tensor, target: torch.Tensor, config: RegressorConfig) -> torch.Tensor:
-    """Smooth L1 between network outputs and normalised targets (B, N, K * D), mean over everything."""
-    return F.smooth_l1_loss(pred, target, beta=config.loss_beta)
+    """L1, smooth L1 or L2 between network outputs and standardised targets (B, N, K * D), mean over everything."""
+    if config.loss == "l1":
+        return F.l1_loss(pred, target)
+    if config.loss == "smooth_l1":
+        return F.smooth_l1_loss(pred, target, beta=config.loss_beta)
+    return F.mse_loss(pred, target)
 
 
 def vote_error(pred_votes: np.ndarray, gt: np.ndarray, scheme: str) -> float:
@@ -242,37 +402,97 @@ class _Data:
     keypoints: torch.Tensor  # (S, K, 3) camera mm (GT-posed)
     K: torch.Tensor  # (S, 3, 3)
     obj_index: torch.Tensor  # (S,)
+    normals: torch.Tensor | None = None  # (S, N, 4) normal + curvature, camera frame
 
 
 def _prepare(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], obj_ids: Sequence[int],
-             device: torch.device) -> _Data:
+             device: torch.device, config: RegressorConfig) -> _Data:
     lut = {int(o): i for i, o in enumerate(obj_ids)}
     idx = np.array([lut[int(o)] for o in segments.obj_ids], np.int64)
     f = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=device)  # noqa: E731
-    return _Data(f(segment_points_camera(segments)), f(segments.colors), f(gt_keypoints_camera(segments, keypoints)),
-                 f(segments.K), torch.as_tensor(idx, device=device))
+    pts = f(segment_points_camera(segments))
+    nrm = segment_normals(pts, config.normal_k) if config.use_normals else None
+    return _Data(pts, f(segments.colors), f(gt_keypoints_camera(segments, keypoints)), f(segments.K),
+                 torch.as_tensor(idx, device=device), nrm)
 
 
-def _targets(data: _Data, rows: torch.Tensor, cols: torch.Tensor | None, config: RegressorConfig
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Inputs (B, P, C), normalised targets (B, P, K * D) and object index (B,) of segments `rows`, points `cols` (B, P)."""
-    pts = data.points[rows]
-    col = data.colors[rows]
-    if cols is not None:
-        pts = torch.gather(pts, 1, cols[..., None].expand(-1, -1, 3))
-        col = torch.gather(col, 1, cols[..., None].expand(-1, -1, 3))
-    kp = data.keypoints[rows]
+def _batch(data: _Data, rows: np.ndarray, cols: np.ndarray | None, config: RegressorConfig,
+           aug: Mapping[str, np.ndarray] | None = None) -> tuple[Inputs, torch.Tensor, torch.Tensor]:
+    """Inputs, GT votes (B, K, P[, D]) and object index (B,) of segments `rows`, points `cols` (B, P), augmented."""
+    dev = data.points.device
+    r = torch.as_tensor(rows, device=dev)
+    nrm = None
+    if cols is None:
+        pts, col = data.points[r], data.colors[r]
+        if data.normals is not None:
+            nrm = data.normals[r]
+    else:
+        c = torch.as_tensor(cols, device=dev)
+        pts, col = data.points[r[:, None], c], data.colors[r[:, None], c]
+        if data.normals is not None:
+            nrm = data.normals[r[:, None], c]
+    kp = data.keypoints[r]
+    if aug is not None:
+        if np.any(aug["roll"] != 0):
+            roll = torch.as_tensor(aug["roll"], device=dev)
+            if nrm is not None:
+                n3, _ = roll_about_optical_axis(nrm[..., :3], kp[:, :0], roll)
+                nrm = torch.cat([n3, nrm[..., 3:]], -1)
+            pts, kp = roll_about_optical_axis(pts, kp, roll)
+        if "gain" in aug:
+            col = jitter_colors(col, torch.as_tensor(aug["gain"], device=dev), torch.as_tensor(aug["offset"], device=dev))
     with torch.no_grad():
-        v = gt_votes_torch(config.scheme, pts, kp, data.K[rows])
-    return network_inputs(pts, col, config), normalise_votes(v, config), data.obj_index[rows]
+        v = gt_votes_torch(config.scheme, pts, kp, data.K[r])
+    return network_inputs(pts, col, config, nrm), v, data.obj_index[r]
 
 
-def _lr_factor(config: RegressorConfig, epoch: int, total_epochs: int) -> float:
+@torch.no_grad()
+def fit_target_stats(net: PointVoteNet, data: _Data, config: RegressorConfig, max_segments: int = 1024,
+                     points: int = 128) -> None:
+    """Set net.target_mean / target_std from the (augmented) training targets of each object; vectors stay (0, 1).
+
+    Uses up to max_segments segments per object and `points` points of each, augmented as in training, seeded.
+    """
+    if config.scheme == "vector":
+        return
+    rng = np.random.default_rng([config.seed, 7919])
+    K, D = config.num_keypoints, config.vote_dim
+    oi_all = data.obj_index.cpu().numpy()
+    N = data.points.shape[1]
+    for o in range(net.num_objects):
+        rows = np.flatnonzero(oi_all == o)[:max_segments]
+        if rows.size == 0:
+            continue
+        cols = point_subsets(rng, len(rows), N, min(points, N))
+        aug = sample_augmentation(rng, len(rows), config.augment_roll_deg, 0.0)
+        inp, v, _ = _batch(data, rows, cols, config, aug)
+        y = _flat_votes(v, config)
+        if config.scheme == "offset" and config.offset_residual:
+            y = y + inp.rel.repeat(1, 1, K)
+        y = y.reshape(-1, K, D)
+        mean = y.mean(0)  # (K, D)
+        if config.target_norm == "scale":
+            std = torch.full((K,), config.scale_mm, device=y.device)
+        else:
+            std = ((y - mean) ** 2).mean(dim=(0, 2)).sqrt().clamp_min(1e-3 * config.scale_mm)
+        net.target_mean[o] = mean.reshape(-1)
+        net.target_std[o] = std
+
+
+def lr_factor(config: RegressorConfig, step: int, total_steps: int, epoch: int) -> float:
+    """Learning-rate multiplier at a step (0-based) of total_steps (epoch for the step schedule)."""
+    T = max(1, total_steps)
     if config.lr_schedule == "constant":
         return 1.0
     if config.lr_schedule == "step":
         return config.lr_gamma ** (epoch // max(1, config.lr_step_epochs))
-    return 0.5 * (1.0 + math.cos(math.pi * epoch / max(1, total_epochs)))
+    if config.lr_schedule == "cosine":
+        return 0.5 * (1.0 + math.cos(math.pi * min(step, T) / T))
+    w = int(config.warmup * T)  # onecycle: linear warm-up from 1/25, then cosine down to 1/1000
+    if step < w:
+        return 1.0 / 25.0 + (1.0 - 1.0 / 25.0) * step / max(1, w)
+    f = min(1.0, (step - w) / max(1, T - w))
+    return 1e-3 + (1.0 - 1e-3) * 0.5 * (1.0 + math.cos(math.pi * f))
 
 
 class VoteRegressor:
@@ -309,7 +529,11 @@ class VoteRegressor:
     @torch.no_grad()
     def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray] | None = None,
                 batch_size: int = 32) -> np.ndarray:
-        """Votes (S, K, N[, D]) in mm / unit vectors for every point of every segment (camera frame)."""
+        """Votes (S, K, N[, D]) in mm / unit vectors for every point of every segment (camera frame).
+
+        Each segment's points are split into chunks of train_points (the training density; the last chunk padded
+        by repeats), in a per-segment seeded order, so a segment gets the same votes in any subset or order.
+        """
         c = self.config
         if keypoints is not None and len(segments):
             kk = stack_keypoints(keypoints, segments.obj_ids).shape[1]
@@ -321,6 +545,7 @@ class VoteRegressor:
         if S == 0:
             return out
         pts_all = segment_points_camera(segments).astype(np.float32)
+        nrm_all = segment_normals(torch.as_tensor(pts_all), c.normal_k).numpy() if c.use_normals else None
         P = min(c.train_points, N)
         chunks = int(math.ceil(N / P))
         for oid in sorted({int(o) for o in segments.obj_ids}):
@@ -330,7 +555,6 @@ class VoteRegressor:
             rows = np.flatnonzero(segments.obj_ids == oid)
             for b in range(0, len(rows), batch_size):
                 r = rows[b:b + batch_size]
-                # each segment's points split into chunks of P (the training density), the last padded by repeats
                 perm = np.stack([np.random.default_rng([c.seed, int(segments.scene_ids[i]), int(segments.im_ids[i]),
                                                         int(segments.gt_ids[i])]).permutation(N) for i in r])
                 pad = chunks * P - N
@@ -339,8 +563,11 @@ class VoteRegressor:
                 cols = perm.reshape(len(r), chunks, P)
                 pts = torch.as_tensor(pts_all[r[:, None, None], cols].reshape(-1, P, 3), device=dev)
                 col = torch.as_tensor(segments.colors[r[:, None, None], cols].reshape(-1, P, 3), device=dev)
+                nrm = None if nrm_all is None else \
+                    torch.as_tensor(nrm_all[r[:, None, None], cols].reshape(-1, P, 4), device=dev)
                 obj = torch.full((pts.shape[0],), oi, dtype=torch.long, device=dev)
-                v = denormalise_votes(net(network_inputs(pts, col, c), obj), c).cpu().numpy()
+                inp = network_inputs(pts, col, c, nrm)
+                v = net.decode(net(inp.x, obj, inp.centroid), obj, inp.rel).cpu().numpy()
                 v = v.reshape(len(r), chunks, *v.shape[1:])  # (B, chunks, K, P[, D])
                 for bi, i in enumerate(r):
                     for ch in range(chunks):
@@ -350,8 +577,9 @@ class VoteRegressor:
     def save(self, path: str | Path) -> Path:
         """Write the regressor (config, object ids, keypoints, weights, history) to one file, atomically."""
         path = Path(path)
-        state = {"format": CHECKPOINT_FORMAT, "version": version_string(), "config": self.config.to_json(),
-                 "obj_ids": self.obj_ids, "keypoints": {str(k): v.tolist() for k, v in self.keypoints.items()},
+        state = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "version": version_string(),
+                 "config": self.config.to_json(), "obj_ids": self.obj_ids,
+                 "keypoints": {str(k): v.tolist() for k, v in self.keypoints.items()},
                  "nets": {k: {"num_objects": n.num_objects, "state_dict": n.state_dict()} for k, n in self.nets.items()},
                  "history": self.history}
         with atomic_path(path) as tmp:
@@ -370,11 +598,15 @@ class VoteRegressor:
             raise DataError(path, f"cannot read vote regressor: {exc}") from None
         if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
             raise DataError(path, "not a keygnet vote regressor file")
+        if state.get("format_version", 1) != CHECKPOINT_VERSION:
+            raise DataError(path, f"vote regressor file format {state.get('format_version', 1)}, this keygnet reads "
+                                  f"{CHECKPOINT_VERSION}: retrain it")
         config = replace(RegressorConfig.from_json(state["config"]), device=device)
         nets = {}
         for name, d in state["nets"].items():
             net = PointVoteNet(config, d["num_objects"]).to(resolve_device(device))
             net.load_state_dict(d["state_dict"])
+            net.eval()
             nets[name] = net
         return cls(config, state["obj_ids"], nets, {int(k): np.array(v) for k, v in state["keypoints"].items()},
                    state.get("history"))
@@ -382,35 +614,85 @@ class VoteRegressor:
 
 @dataclass
 class TrainResult:
-    """The trained regressor and, per network, the history rows (epoch, step, train_loss, val_loss, val_err, elapsed_s)."""
+    """The trained regressor and, per network, the history rows (epoch, step, train_loss, lr, elapsed_s, cpu_s,
+    and with validation data val_loss, val_err)."""
 
     regressor: VoteRegressor
     history: dict[str, list[dict[str, float]]] = field(default_factory=dict)
+
+
+def time_to_error(history: Sequence[Mapping[str, float]], target: float, key: str = "val_err"
+                  ) -> dict[str, float] | None:
+    """The first history row whose `key` (validation vote error) is <= target, as {step, elapsed_s, cpu_s, epoch}
+    (None when never reached): the benchmark's "training time to a fixed validation error"."""
+    for row in history:
+        if key in row and row[key] <= target:
+            return {k: float(row[k]) for k in ("epoch", "step", "elapsed_s", "cpu_s", key) if k in row}
+    return None
+
+
+def constant_baseline_error(train: SegmentSet, val: SegmentSet, keypoints: Mapping[int, np.ndarray],
+                            scheme: str) -> float:
+    """Validation vote error (mm / deg, as vote_error) of a constant vote per object and keypoint: the median
+    training vote (radial, offset components) or the normalised mean direction (vector). The floor a regressor
+    must beat; the mean over objects of each object's mean error."""
+    from .targets import gt_votes
+
+    check_scheme(scheme)
+    errs = []
+    for o in sorted({int(x) for x in val.obj_ids}):
+        tr, va = train.of_object(o), val.of_object(o)
+        if len(tr) == 0:
+            continue
+        a = gt_votes(scheme, segment_points_camera(tr), gt_keypoints_camera(tr, keypoints), tr.K)
+        b = gt_votes(scheme, segment_points_camera(va), gt_keypoints_camera(va, keypoints), va.K)
+        if scheme == "vector":
+            m = a.mean(axis=(0, 2))
+            m /= np.linalg.norm(m, axis=-1, keepdims=True).clip(1e-12)
+            c = np.broadcast_to(m[None, :, None], b.shape)
+        else:
+            c = np.broadcast_to(np.median(a, axis=(0, 2))[None, :, None], b.shape)
+        errs.append(vote_error(c, b, scheme))
+    return float(np.mean(errs)) if errs else float("nan")
 
 
 def _checkpoint_path(out_dir: Path | None, name: str) -> Path | None:
     return None if out_dir is None else out_dir / name / "checkpoint.pt"
 
 
-def _evaluate(net: PointVoteNet, data: _Data, config: RegressorConfig, batch_size: int = 32) -> tuple[float, float]:
-    """Validation loss and vote error (mm or deg) on the first train_points points of every segment."""
+def _evaluate(net: PointVoteNet, data: _Data, config: RegressorConfig, batch_size: int = 64) -> tuple[float, float]:
+    """Validation loss and vote error (mm or deg) on the first train_points points of every segment (no augmentation)."""
+    was = net.training
     net.eval()
     losses, errs, n = 0.0, 0.0, 0
     S = data.points.shape[0]
     P = min(config.train_points, data.points.shape[1])
     with torch.no_grad():
         for b in range(0, S, batch_size):
-            rows = torch.arange(b, min(S, b + batch_size), device=data.points.device)
-            cols = torch.arange(P, device=data.points.device).expand(len(rows), P)
-            x, y, oi = _targets(data, rows, cols, config)
-            pred = net(x, oi)
-            losses += float(vote_loss(pred, y, config)) * len(rows)
-            pv = denormalise_votes(pred, config).cpu().numpy()
-            gv = denormalise_votes(y, config).cpu().numpy()
-            errs += vote_error(pv, gv, config.scheme) * len(rows)
+            rows = np.arange(b, min(S, b + batch_size))
+            cols = np.tile(np.arange(P), (len(rows), 1))
+            inp, v, oi = _batch(data, rows, cols, config)
+            pred = net(inp.x, oi, inp.centroid)
+            losses += float(vote_loss(pred, net.encode(v, oi, inp.rel), config)) * len(rows)
+            pv = net.decode(pred, oi, inp.rel).cpu().numpy()
+            errs += vote_error(pv, v.cpu().numpy(), config.scheme) * len(rows)
             n += len(rows)
-    net.train()
+    net.train(was)
     return losses / max(n, 1), errs / max(n, 1)
+
+
+def _load_checkpoint(ckpt: Path, config: RegressorConfig, device: torch.device) -> dict:
+    try:
+        st = torch.load(ckpt, map_location=device, weights_only=False)
+    except Exception as exc:  # noqa: BLE001
+        raise DataError(ckpt, f"cannot read checkpoint: {exc}") from None
+    saved = {k: v for k, v in st.get("config", {}).items() if k not in RUNTIME_KEYS}
+    now = {k: v for k, v in config.to_json().items() if k not in RUNTIME_KEYS}
+    if saved != now:
+        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        raise ConfigError(f"checkpoint {ckpt} was written with other settings ({', '.join(diff)}); "
+                          "use another output folder or do not resume")
+    return st
 
 
 def _train_one(name: str, train: _Data, val: _Data | None, num_objects: int, config: RegressorConfig,
@@ -423,62 +705,64 @@ def _train_one(name: str, train: _Data, val: _Data | None, num_objects: int, con
     with torch.random.fork_rng(devices=[]):  # seeded initialisation without touching the caller's RNG
         torch.manual_seed(config.seed)
         net = PointVoteNet(config, num_objects).to(device)
+    fit_target_stats(net, train, config)
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     history: list[dict[str, float]] = []
-    start_epoch, step, elapsed = 0, 0, 0.0
+    start_epoch, step, elapsed, cpu = 0, 0, 0.0, 0.0
     if ckpt is not None and resume and ckpt.is_file():
-        try:
-            st = torch.load(ckpt, map_location=device, weights_only=False)
-        except Exception as exc:  # noqa: BLE001
-            raise DataError(ckpt, f"cannot read checkpoint: {exc}") from None
-        saved = {k: v for k, v in st.get("config", {}).items() if k != "device"}
-        now = {k: v for k, v in config.to_json().items() if k != "device"}
-        if saved != now:
-            diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-            raise ConfigError(f"checkpoint {ckpt} was written with other settings ({', '.join(diff)}); "
-                              "use another output folder or do not resume")
+        st = _load_checkpoint(ckpt, config, device)
         net.load_state_dict(st["state_dict"])
         opt.load_state_dict(st["optimizer"])
         start_epoch, step, elapsed, history = st["epoch"], st["step"], st["elapsed_s"], st["history"]
+        cpu = st.get("cpu_s", 0.0)
     S, N = train.points.shape[:2]
     P = min(config.train_points, N)
-    steps_per_epoch = max(1, int(math.ceil(S / config.batch_size)))
-    total_epochs = config.epochs
+    B = min(config.batch_size, S)
+    steps_per_epoch = max(1, S // B)  # full batches only (BatchNorm, and equal step sizes)
+    total_steps = config.epochs * steps_per_epoch
     if config.max_steps is not None:
-        total_epochs = min(total_epochs, int(math.ceil(config.max_steps / steps_per_epoch)))
-    bar = tqdm(total=total_epochs, initial=start_epoch, desc=f"train {config.scheme} {name}", unit="epoch",
+        total_steps = min(total_steps, int(config.max_steps))
+    total_epochs = int(math.ceil(total_steps / steps_per_epoch))
+    bar = tqdm(total=total_steps, initial=step, desc=f"train {config.scheme} {name}", unit="step",
                disable=not progress)
     net.train()
     last = total_epochs if max_epochs_this_call is None else min(total_epochs, start_epoch + int(max_epochs_this_call))
+    stop = step >= total_steps or (config.max_time_s is not None and elapsed >= config.max_time_s)
     for epoch in range(start_epoch, last):
-        if config.max_steps is not None and step >= config.max_steps:
+        if stop:
             break
-        t0 = time.perf_counter()
-        for g in opt.param_groups:
-            g["lr"] = config.lr * _lr_factor(config, epoch, total_epochs)
+        t0, c0 = time.perf_counter(), time.process_time()
         rng = np.random.default_rng([config.seed, epoch])
         order = rng.permutation(S)
         tot, cnt = 0.0, 0
-        for b in range(0, S, config.batch_size):
-            if config.max_steps is not None and step >= config.max_steps:
+        for b in range(steps_per_epoch):
+            if step >= total_steps:
+                stop = True
                 break
-            rows_np = order[b:b + config.batch_size]
-            cols_np = np.stack([rng.choice(N, size=P, replace=False) for _ in rows_np])
-            rows = torch.as_tensor(rows_np, device=device)
-            cols = torch.as_tensor(cols_np, device=device)
-            x, y, oi = _targets(train, rows, cols, config)
-            loss = vote_loss(net(x, oi), y, config)
+            rows = order[b * B:(b + 1) * B]
+            cols = point_subsets(rng, len(rows), N, P)
+            aug = sample_augmentation(rng, len(rows), config.augment_roll_deg, config.color_jitter)
+            lr = config.lr * lr_factor(config, step, total_steps, epoch)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            inp, v, oi = _batch(train, rows, cols, config, aug)
+            loss = vote_loss(net(inp.x, oi, inp.centroid), net.encode(v, oi, inp.rel), config)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip > 0:
                 nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
             opt.step()
-            tot += float(loss.detach()) * len(rows_np)
-            cnt += len(rows_np)
+            tot += float(loss.detach()) * len(rows)
+            cnt += len(rows)
             step += 1
+            bar.update(1)
+            if config.max_time_s is not None and elapsed + time.perf_counter() - t0 >= config.max_time_s:
+                stop = True
+                break
         elapsed += time.perf_counter() - t0
-        row = {"epoch": epoch + 1, "step": step, "train_loss": tot / max(cnt, 1), "elapsed_s": elapsed,
-               "lr": config.lr * _lr_factor(config, epoch, total_epochs)}
+        cpu += time.process_time() - c0
+        row = {"epoch": epoch + 1, "step": step, "train_loss": tot / max(cnt, 1), "lr": lr, "elapsed_s": elapsed,
+               "cpu_s": cpu}
         if val is not None and val.points.shape[0]:
             row["val_loss"], row["val_err"] = _evaluate(net, val, config)
         history.append(row)
@@ -486,8 +770,8 @@ def _train_one(name: str, train: _Data, val: _Data | None, num_objects: int, con
             ckpt.parent.mkdir(parents=True, exist_ok=True)
             with atomic_path(ckpt) as tmp:
                 torch.save({"config": config.to_json(), "state_dict": net.state_dict(), "optimizer": opt.state_dict(),
-                            "epoch": epoch + 1, "step": step, "elapsed_s": elapsed, "history": history}, tmp)
-        bar.update(1)
+                            "epoch": epoch + 1, "step": step, "elapsed_s": elapsed, "cpu_s": cpu,
+                            "history": history}, tmp)
         bar.set_postfix(loss=f"{row['train_loss']:.4f}", **({"val": f"{row['val_err']:.2f}"} if "val_err" in row else {}))
     bar.close()
     net.eval()
@@ -523,13 +807,19 @@ def train_regressor(train: SegmentSet, keypoints: Mapping[int, np.ndarray], conf
     else:
         groups = [(f"obj_{o:06d}", train.of_object(o), None if val is None else val.of_object(o), [o])
                   for o in obj_ids if np.any(train.obj_ids == o)]
-    for name, tr, va, ids in groups:
-        data_tr = _prepare(tr, keypoints, ids, device)
-        data_va = None if va is None or len(va) == 0 else _prepare(va, keypoints, ids, device)
-        net, hist = _train_one(name, data_tr, data_va, len(ids), config, _checkpoint_path(out, name), resume, progress,
-                               max_epochs_this_call)
-        nets[name] = net
-        history[name] = hist
+    threads = torch.get_num_threads()
+    if config.num_threads > 0:
+        torch.set_num_threads(config.num_threads)
+    try:
+        for name, tr, va, ids in groups:
+            data_tr = _prepare(tr, keypoints, ids, device, config)
+            data_va = None if va is None or len(va) == 0 else _prepare(va, keypoints, ids, device, config)
+            net, hist = _train_one(name, data_tr, data_va, len(ids), config, _checkpoint_path(out, name), resume,
+                                   progress, max_epochs_this_call)
+            nets[name] = net
+            history[name] = hist
+    finally:
+        torch.set_num_threads(threads)
     used = {int(o): np.asarray(keypoints[int(o)], np.float64) for o in obj_ids if int(o) in keypoints}
     reg = VoteRegressor(config, obj_ids, nets, used, history)
     if out is not None:

@@ -104,7 +104,7 @@ def gt_votes_torch(scheme: str, points_cam: torch.Tensor, keypoints_cam: torch.T
 
 
 def gt_votes(scheme: str, points_cam: np.ndarray, keypoints_cam: np.ndarray, K: np.ndarray | None = None) -> np.ndarray:
-    """GT votes of camera-frame points (S, N, 3) for keypoints (S, K, 3) mm: radial (S, K, N), offset (S, K, N, 3), vector (S, K, N, 2)."""
+    """GT votes of camera points (S, N, 3) for keypoints (S, K, 3) mm: radial (S, K, N), offset (S, K, N, 3), vector (S, K, N, 2)."""
     p = torch.as_tensor(np.asarray(points_cam, np.float64))
     k = torch.as_tensor(np.asarray(keypoints_cam, np.float64))
     Kt = None if K is None else torch.as_tensor(np.asarray(K, np.float64))

@@ -57,7 +57,7 @@ class RadialConfig:
 
     resolution_mm: float = 5.0  # final voxel size (RCVPose: 5 mm)
     coarse_factor: int = 4  # coarse voxel = coarse_factor * resolution_mm (1: a single full-resolution grid)
-    max_voters: int = 512  # voters (seeded subsample) that fill the accumulators; the refinement uses all
+    max_voters: int = 256  # voters (seeded subsample) that fill the accumulators; the refinement uses all
     max_coarse_voxels: int = 400_000  # the coarse voxel grows when the search box would need more
     candidates: int = 3  # accumulator peaks kept per keypoint (mirror candidates)
     min_separation_mm: float | None = None  # peaks closer than this are one peak (default 2 coarse voxels)
@@ -229,9 +229,10 @@ def select_consistent(candidates: Sequence[np.ndarray], supports: Sequence[np.nd
 
     candidates[j] (M_j, 3) with supports[j] (M_j,). Combinations are ranked by the RMS residual of a proper rigid
     fit of the model keypoints onto them (the mutual-distance test, reflection-aware); among those within
-    max(tie_mm, best residual) of the best, the segment's surface fit (surface_check = (segment points (N, 3) camera mm, model points (V, 3) model mm):
-    median distance from the segment to the posed model points) decides, else the total support. A keypoint with
-    no candidate gets NaN. When there are more than max_combinations, each keypoint keeps its two best.
+    max(tie_mm, best residual) of the best, the segment's surface fit decides (surface_check = (segment points
+    (N, 3) camera mm, model points (V, 3) model mm): the median distance from the segment to the posed model points),
+    else the total support. A keypoint with no candidate gets NaN. When there are more than max_combinations,
+    each keypoint keeps its two best.
     """
     K = len(candidates)
     kp_model = np.asarray(model_keypoints, np.float64)

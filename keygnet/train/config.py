@@ -80,8 +80,8 @@ class TrainConfig:
             raise ConfigError(f"optim.name must be one of {', '.join(OPTIMIZERS)}, got {self.optim.name!r}")
         if self.readout not in READOUTS:
             raise ConfigError(f"readout must be one of {', '.join(READOUTS)}, got {self.readout!r}")
-        if self.bound not in ("sphere", "none"):
-            raise ConfigError(f"bound must be 'sphere' or 'none', got {self.bound!r}")
+        if self.bound not in ("sphere", "box", "none"):
+            raise ConfigError(f"bound must be 'sphere', 'box' or 'none', got {self.bound!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.points < 8:
             raise ConfigError("epochs and batch_size must be >= 1, points >= 8")
         if not 0 <= self.val_fraction < 1:

@@ -6,7 +6,9 @@
   CE), of the distance between the two keypoints' distributions of the vote statistic of keygnet.votes.vote_statistic
   (radius for radial and offset votes, angular spread for vector votes), by keygnet.distributions: exact 1-D W1
   (default) or KL / JS / CE between soft histograms. Differentiable for every vote type.
-- D_disp = mean over pairs of exp(-gamma ||k_i - k_j|| / unit) (gamma 0.5).
+- D_disp = mean over pairs of exp(-gamma ||k_i - k_j|| / unit) (gamma 0.5); with dispersion_frame "box" the distance
+  is taken in the object's box frame, each axis divided by the object's half box size, so that a keypoint set spreads
+  in proportion to the object's extent along each axis (the official code normalises each axis by its half-extent).
 - P, the gradient penalty (lambda, default 10; 0 disables), in one of two forms:
   * "votes" (the paper's, Eq. 3, on the critic's input, the votes): with the exact 1-D W1 the critic of a keypoint
     pair is known in closed form, the Kantorovich potential f with slope f' = sign(F_j - F_i) (F the empirical CDFs
@@ -39,6 +41,7 @@ from ..votes import VOTE_TYPES, vote_statistic
 
 GP_FORMS: tuple[str, ...] = ("votes", "input", "none")
 UNITS: tuple[str, ...] = ("object", "dataset")
+DISPERSION_FRAMES: tuple[str, ...] = ("euclidean", "box")
 _LENGTH_STATISTICS = ("radial", "offset")
 
 
@@ -55,6 +58,7 @@ class LossConfig:
     gp_lambda: float = 10.0
     gp_form: str = "votes"
     units: str = "object"
+    dispersion_frame: str = "euclidean"  # or "box": distances per axis in units of the object's half box size
     min_separation: float = 0.0  # fraction of the object diameter; 0 = off
     separation_weight: float = 100.0
 
@@ -65,6 +69,9 @@ class LossConfig:
             raise ValueError(f"unknown metric {self.metric!r}; expected one of {', '.join(METRICS)}")
         if self.gp_form not in GP_FORMS:
             raise ValueError(f"unknown gradient-penalty form {self.gp_form!r}; expected one of {', '.join(GP_FORMS)}")
+        if self.dispersion_frame not in DISPERSION_FRAMES:
+            raise ValueError(f"unknown dispersion frame {self.dispersion_frame!r}; expected one of "
+                             f"{', '.join(DISPERSION_FRAMES)}")
         if self.units not in UNITS:
             raise ValueError(f"unknown units {self.units!r}; expected one of {', '.join(UNITS)}")
         if self.gamma <= 0 or self.dispersion_weight < 0 or self.gp_lambda < 0:
@@ -120,9 +127,15 @@ def pairwise_vote_distance(stat: torch.Tensor, metric: str = "w1", bins: int = 3
 
 
 def dispersion(keypoints: torch.Tensor, unit: torch.Tensor, gamma: float = 0.5) -> torch.Tensor:
-    """Mean over pairs of exp(-gamma ||k_i - k_j|| / unit): keypoints (B, K, 3) mm, unit (B,) mm -> (B,)."""
+    """Mean over pairs of exp(-gamma ||(k_i - k_j) / unit||): keypoints (B, K, 3) mm, unit (B,) or (B, 3) mm -> (B,).
+
+    A (B, 3) unit divides each axis separately (distances in the object's box frame).
+    """
     i, j = pair_indices(keypoints.shape[1], keypoints.device)
-    d = pair_distances(keypoints)[:, i, j] / unit.view(-1, 1)
+    if unit.dim() == 2:
+        d = pair_distances(keypoints / unit[:, None, :])[:, i, j]
+    else:
+        d = pair_distances(keypoints)[:, i, j] / unit.view(-1, 1)
     return torch.exp(-gamma * d).mean(-1)
 
 
@@ -180,16 +193,22 @@ def input_gradient_penalty(raw_fn, points: torch.Tensor, colors: torch.Tensor | 
 def keygnet_loss(keypoints: torch.Tensor, points: torch.Tensor, unit: torch.Tensor, diameter: torch.Tensor,
                  config: LossConfig, alpha: float = 0.7, beta: float = 0.3, R: torch.Tensor | None = None,
                  t: torch.Tensor | None = None, K: torch.Tensor | None = None, gp_eps: torch.Tensor | None = None,
-                 input_penalty: torch.Tensor | None = None) -> LossTerms:
+                 input_penalty: torch.Tensor | None = None, half_sizes: torch.Tensor | None = None) -> LossTerms:
     """The loss of keypoints (B, K, 3) mm on segments points (B, N, 3) mm of objects with unit and diameter (B,) mm.
 
     R (B, 3, 3), t (B, 3) mm and K (B, 3, 3) are needed for vector votes. gp_eps (B, P, N) are the interpolation
     weights of the "votes" penalty (drawn from torch's global generator when None); input_penalty (B,) is the
-    unweighted "input" penalty computed by the caller (it needs the network).
+    unweighted "input" penalty computed by the caller (it needs the network); half_sizes (B, 3) mm, the objects'
+    half box sizes, are needed by dispersion_frame "box".
     """
     stat = scaled_statistic(config.vote_type, points, keypoints, unit, R, t, K)
     vote = pairwise_vote_distance(stat, config.metric, config.bins, config.bandwidth)
-    disp = dispersion(keypoints, unit, config.gamma)
+    if config.dispersion_frame == "box":
+        if half_sizes is None:
+            raise ValueError('dispersion_frame "box" needs the half box size of each segment\'s object')
+        disp = dispersion(keypoints, half_sizes, config.gamma)
+    else:
+        disp = dispersion(keypoints, unit, config.gamma)
     zeros = vote.new_zeros(vote.shape)
     if config.gp_lambda > 0 and config.gp_form == "votes":
         penalty = config.gp_lambda * critic_flat_fraction(stat.detach(), gp_eps)

@@ -7,7 +7,7 @@
 - "segments": the mean, per keypoint, of the network's outputs on all of the object's segments (objects without
   segments fall back to "model"). Also reports the spread (RMS distance of the per-segment keypoints to the mean).
 - "shared": the paper's single set for all objects: the "model" read-out of every object expressed in the network's
-  normalised frame ((k - c_o) / R_o with the sphere bound, k / s without), averaged over objects, and mapped back into
+  normalised frame ((k - c_o) / R_o with a sphere or box bound, k / s without), averaged over objects, and mapped back into
   each object's frame.
 """
 
@@ -95,14 +95,14 @@ def read_out(net: KeyGNet, mode: str, load_model: Callable[[int], object], obj_i
 
 
 def _normalise(net: KeyGNet, kps: np.ndarray, row: int) -> np.ndarray:
-    if net.bound == "sphere":
-        return (kps - net.centers[row].cpu().numpy()) / float(net.radii[row])
+    if net.bound in ("sphere", "box"):
+        return (kps - net.centers[row].cpu().numpy()) / net.bound_scales[row].cpu().numpy()
     return kps / net.scale
 
 
 def _denormalise(net: KeyGNet, q: np.ndarray, row: int) -> np.ndarray:
-    if net.bound == "sphere":
-        return net.centers[row].cpu().numpy() + float(net.radii[row]) * q
+    if net.bound in ("sphere", "box"):
+        return net.centers[row].cpu().numpy() + net.bound_scales[row].cpu().numpy() * q
     return q * net.scale
 
 

@@ -110,6 +110,7 @@ class SegmentTensors:
     R: torch.Tensor  # (S, 3, 3)
     t: torch.Tensor  # (S, 3) mm
     K: torch.Tensor  # (S, 3, 3)
+    half_sizes: torch.Tensor | None = None  # (S, 3) mm: half the model-box size of each segment's object
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -120,8 +121,9 @@ def segment_tensors(seg: SegmentSet, frames: ObjectFrames, units: str, device: t
     diam = frames.diameters[rows]
     unit = diam / 2.0 if units == "object" else np.full(len(rows), frames.dataset_scale)
     f = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=device)  # noqa: E731
+    half = frames.half_sizes[rows] if frames.half_sizes is not None else np.ones((len(rows), 3))
     return SegmentTensors(f(seg.points), f(seg.colors), torch.as_tensor(rows, device=device), f(unit), f(diam),
-                          f(seg.R_m2c), f(seg.t_m2c), f(seg.K))
+                          f(seg.R_m2c), f(seg.t_m2c), f(seg.K), f(half))
 
 
 def _generator(*key: int) -> torch.Generator:
@@ -202,7 +204,8 @@ def compute_loss(net: torch.nn.Module, core: KeyGNet, config: TrainConfig, data:
     needs_pose = lc.vote_type == "vector"
     terms = keygnet_loss(kps, pts, data.unit[ids], data.diameter[ids], lc, alpha, beta,
                          data.R[ids] if needs_pose else None, data.t[ids] if needs_pose else None,
-                         data.K[ids] if needs_pose else None, noise_rows.gp_eps.to(pts.device), input_pen)
+                         data.K[ids] if needs_pose else None, noise_rows.gp_eps.to(pts.device), input_pen,
+                         data.half_sizes[ids] if data.half_sizes is not None else None)
     return terms, kps
 
 
@@ -507,7 +510,8 @@ def evaluate(net, core: KeyGNet, config: TrainConfig, data: SegmentTensors, alph
         needs_pose = lc.vote_type == "vector"
         terms = keygnet_loss(kps, pts, data.unit[ids], data.diameter[ids], lc, alpha, beta,
                              data.R[ids] if needs_pose else None, data.t[ids] if needs_pose else None,
-                             data.K[ids] if needs_pose else None, noise.gp_eps.to(pts.device), None)
+                             data.K[ids] if needs_pose else None, noise.gp_eps.to(pts.device), None,
+                             data.half_sizes[ids] if data.half_sizes is not None else None)
         _accumulate(sums, terms, kps, data.diameter[ids], exclude_penalty=True)
     return StepSums.from_tensor(_all_reduce_sum(sums.as_tensor().to(data.points.device), d).cpu())
 

@@ -1,0 +1,52 @@
+"""Training-time augmentation of camera-frame segments that keeps the vote targets consistent.
+
+The targets are computed after the augmentation from the augmented points and GT keypoints, so any rigid motion
+applied to both is consistent by construction. The one used here is a *roll about the camera's optical axis*
+(a rotation of the whole segment and its keypoints about the camera z axis, through the camera centre): it is
+the same scene seen by a camera rolled about its axis, so visibility, occlusion and the perspective stay physical,
+and the three vote types (radius, camera-frame offset, image direction via K) are recomputed exactly. Colour
+jitter (a per-sample gain per channel and a brightness offset) changes no target. Point subsets are drawn without
+replacement. All randomness comes from a numpy Generator the caller seeds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def roll_matrices(angles: torch.Tensor) -> torch.Tensor:
+    """Rotations (B, 3, 3) about the camera z axis by angles (B,) rad (x towards y)."""
+    c, s = torch.cos(angles), torch.sin(angles)
+    z, o = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([torch.stack([c, -s, z], -1), torch.stack([s, c, z], -1), torch.stack([z, z, o], -1)], -2)
+
+
+def roll_about_optical_axis(points: torch.Tensor, keypoints: torch.Tensor, angles: torch.Tensor
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera-frame points (B, N, 3) and keypoints (B, K, 3) mm rolled by angles (B,) rad about the camera z axis."""
+    R = roll_matrices(angles.to(points.dtype)).transpose(1, 2)  # row vectors: p @ R^T
+    return points @ R, keypoints @ R
+
+
+def jitter_colors(colors: torch.Tensor, gain: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """Colours (B, N, 3) in [0, 1] times a gain (B, 3) plus an offset (B,), clipped to [0, 1]."""
+    return (colors * gain[:, None, :] + offset[:, None, None]).clamp(0.0, 1.0)
+
+
+def point_subsets(rng: np.random.Generator, batch: int, n: int, p: int) -> np.ndarray:
+    """Indices (batch, p) int64: for each row, p distinct points of n, uniformly (p <= n)."""
+    if p >= n:
+        return np.argsort(rng.random((batch, n)), axis=1)
+    return np.argpartition(rng.random((batch, n)), p, axis=1)[:, :p]
+
+
+def sample_augmentation(rng: np.random.Generator, batch: int, roll_deg: float, color_jitter: float
+                        ) -> dict[str, np.ndarray]:
+    """Per-sample augmentation parameters: roll angle (rad), colour gain (3,), brightness offset; float32."""
+    out = {"roll": np.radians(rng.uniform(-roll_deg, roll_deg, batch)).astype(np.float32) if roll_deg > 0
+           else np.zeros(batch, np.float32)}
+    if color_jitter > 0:
+        out["gain"] = (1.0 + rng.uniform(-color_jitter, color_jitter, (batch, 3))).astype(np.float32)
+        out["offset"] = rng.uniform(-color_jitter / 2, color_jitter / 2, batch).astype(np.float32)
+    return out
