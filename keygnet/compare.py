@@ -5,7 +5,8 @@ Sets, for one vote type and keypoint count K:
 - BBox: RCVPose's corners (oriented box, x2 about the origin; rows 1..K of Outside9) and, for K < 8, the K corners of
   the model box with minimum vote distance on the TRAINING segments ("BBox-min"); for K = 8, the 8 box corners;
 - random search (the paper's supplementary baseline, scored on the training segments);
-- direct optimisation (keygnet.optimize) for every dispersion weight of the sweep, on the training segments;
+- direct optimisation (keygnet.optimize) for every dispersion weight of the sweep, on the training segments, the
+  weights in increasing order, each also started from the previous weight's solution (a continuation path);
 - KeyGNet read-outs (keypoint files of runs trained with `keygnet train`, or trained here with --train), labelled by
   their dispersion weight.
 All are scored with keygnet.analysis on the HELD-OUT segments: mean pairwise vote distance and minimum pairwise
@@ -37,17 +38,19 @@ class CompareConfig:
 
     vote_type: str = "radial"
     num_keypoints: int = 3
-    weights: tuple[float, ...] = (0.03, 0.1, 0.3, 1.0)
+    weights: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.6)
     metric: str = "w1"
     seed: int = 0
-    optimize_steps: int = 200
-    optimize_segments: int = 64
+    optimize_steps: int = 400
+    optimize_segments: int = 48
     optimize_points: int = 256
+    random_starts: int = 2
     random_candidates: int = 1000
     analysis_segments: int | None = 200
     analysis_points: int | None = 512
     bound_radius: float = 2.0
-    min_separation: float = 0.0
+    min_separation: float = 0.25
+    dispersion_frame: str = "box"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -97,14 +100,17 @@ def optimized_sets(ds, train: SegmentSet, cfg: CompareConfig, obj_ids: list[int]
     from .optimize import OptimizeConfig, optimize_keypoints, optimized_keypoint_set
     from .train.loss import LossConfig
 
-    out = {}
-    for w in cfg.weights:
+    out, previous = {}, None
+    for w in sorted(cfg.weights):  # a continuation path: each weight also starts from the previous one's solution
         oc = OptimizeConfig(num_keypoints=cfg.num_keypoints,
                             loss=LossConfig(vote_type=cfg.vote_type, metric=cfg.metric, dispersion_weight=w,
-                                            min_separation=cfg.min_separation),
+                                            min_separation=cfg.min_separation,
+                                            dispersion_frame=cfg.dispersion_frame),
                             steps=cfg.optimize_steps, max_segments=cfg.optimize_segments, points=cfg.optimize_points,
-                            bound_radius=cfg.bound_radius, seed=cfg.seed)
-        res = optimize_keypoints(ds, train, oc, obj_ids, progress=progress)
+                            random_starts=cfg.random_starts, bound_radius=cfg.bound_radius, seed=cfg.seed)
+        res = optimize_keypoints(ds, train, oc, obj_ids, progress=progress,
+                                 extra_starts={"previous": previous} if previous else None)
+        previous = res.keypoints
         out[w] = optimized_keypoint_set(ds, res, oc)
     return out
 

@@ -6,8 +6,8 @@ alpha/beta of the schedule's final phase, so a dispersion weight means the same 
 averaged over the object's training segments and minimised by Adam, full batch, deterministic. All objects and all
 starts are optimised together in one vectorised problem; per object the start with the lowest final loss is kept.
 
-Starts: "fps" (PVNet FPS keypoints), "bbox" (model-box corners; for 3 keypoints the 3 corners of minimum vote
-distance), "random" (`random_starts` sets uniform in the bound ball, seeded). This is the baseline the paper never
+Starts: "fps" (PVNet FPS keypoints), "bbox" (model-box corners -- for fewer than 8 keypoints the corners of minimum
+vote distance -- and RCVPose's x2 corners, pulled into the bound where they lie outside it), "random" (`random_starts` sets uniform in the bound ball, seeded). This is the baseline the paper never
 ran: a network is not needed to find one keypoint set per object.
 """
 
@@ -88,6 +88,9 @@ def initial_sets(ds, obj_ids: Sequence[int], config: OptimizeConfig, segments: S
         else:
             kp = make_bbox_set(ds, min(k, 8), list(obj_ids), samples=config.fps_samples)
         sets = dict(kp.keypoints)
+        if k <= 8:  # RCVPose's corners too (pulled into the bound by raw_from_keypoints when outside it)
+            out["rcvpose"] = dict(make_bbox_set(ds, k, list(obj_ids), layout="rcvpose", seed=config.seed,
+                                                samples=config.fps_samples).keypoints)
         if k > 8:  # pad with FPS keypoints
             fps = make_fps_set(ds, k - 8, list(obj_ids), samples=config.fps_samples, seed=config.seed).keypoints
             sets = {o: np.vstack([sets[o], fps[o]]) for o in sets}

@@ -35,7 +35,8 @@ def object_loss(ds, seg, obj, kps, c):
     unit = torch.full((len(s),), d / 2, dtype=torch.float64)
     k = torch.as_tensor(np.asarray(kps), dtype=torch.float64).expand(len(s), -1, -1)
     lc = LossConfig(**{**c.loss.to_dict(), "gp_lambda": 0.0})
-    return float(keygnet_loss(k, pts, unit, 2 * unit, lc, c.alpha, c.beta).total)
+    half = torch.as_tensor(ds.models_info[obj].size_xyz / 2, dtype=torch.float64).expand(len(s), 3)
+    return float(keygnet_loss(k, pts, unit, 2 * unit, lc, c.alpha, c.beta, half_sizes=half).total)
 
 
 def test_optimisation_lowers_the_loss_from_every_start_and_respects_the_bound(tiny):

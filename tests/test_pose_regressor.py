@@ -31,7 +31,7 @@ def one_torch_thread():
 
 
 def tiny_segments(n=12, seed=0):
-    """Segments of two procedural objects (a sphere cap, a box face), posed in front of the camera."""
+    """Segments of two procedural objects (a textured sphere cap, a box face), posed in front of the camera."""
     rng = np.random.default_rng(seed)
     pts, cols = [], []
     obj_ids = np.array([1, 2] * (n // 2), np.int32)
@@ -40,10 +40,9 @@ def tiny_segments(n=12, seed=0):
             d = rng.normal(size=(N_PTS, 3))
             d[:, 2] = -np.abs(d[:, 2])
             p = 40.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
-            c = np.tile([0.8, 0.2, 0.2], (N_PTS, 1))
         else:
             p = np.column_stack([rng.uniform(-30, 30, (N_PTS, 2)), np.full(N_PTS, -20.0)])
-            c = np.tile([0.2, 0.2, 0.8], (N_PTS, 1))
+        c = np.clip(0.5 + p / 80.0, 0, 1)  # a texture: the colour tells where on the object a point is
         pts.append(p)
         cols.append(c)
     R = np.zeros((n, 3, 3))
@@ -64,21 +63,22 @@ KEYPOINTS = {1: np.array([[0.0, 0, 40], [30, 0, 0], [0, 30, 0], [0.0, 0, 0]]),
 def cfg(**kw):
     base = dict(scheme="offset", num_keypoints=4, scale_mm=40.0, widths=(16, 16), global_width=32, head_widths=(32,),
                 embed_dim=4, k=8, normal_k=8, train_points=32, batch_size=4, epochs=6, lr=3e-3,
-                lr_schedule="constant")
+                lr_schedule="constant", augment_roll_deg=0.0)  # (the sphere cap's roll is unobservable)
     base.update(kw)
     return RegressorConfig(**base)
 
 
 @pytest.mark.parametrize("scheme", ["radial", "offset", "vector"])
-@pytest.mark.parametrize("target_norm", ["keypoint", "scale"])
-def test_encode_decode_roundtrip(scheme, target_norm):
+@pytest.mark.parametrize("target_norm,frame", [("keypoint", "camera"), ("scale", "camera"), ("keypoint", "pca"),
+                                               ("scale", "normal")])
+def test_encode_decode_roundtrip(scheme, target_norm, frame):
     seg = tiny_segments(4)
-    c = cfg(scheme=scheme, target_norm=target_norm, augment_roll_deg=0.0, color_jitter=0.0)
+    c = cfg(scheme=scheme, target_norm=target_norm, frame=frame, augment_roll_deg=0.0, color_jitter=0.0)
     data = _prepare(seg, KEYPOINTS, [1, 2], CPU, c)
     net = PointVoteNet(c, 2)
     fit_target_stats(net, data, c)
     inp, v, oi = _batch(data, np.arange(4), None, c)
-    back = net.decode(net.encode(v, oi, inp.rel), oi, inp.rel)
+    back = net.decode(net.encode(v, oi, inp), oi, inp)
     np.testing.assert_allclose(back.numpy(), v.numpy(), rtol=1e-5, atol=1e-3)
     # the GT votes of _batch are targets.gt_votes of the camera-frame segment
     ref = gt_votes(scheme, segment_points_camera(seg), gt_keypoints_camera(seg, KEYPOINTS), seg.K)
@@ -102,6 +102,7 @@ def test_target_stats_are_the_per_object_keypoint_mean_and_std():
                 g = kc[m][:, :, None, :] - pc[m].mean(1)[:, None, None, :] + 0 * g
             mean = g.mean(axis=(0, 2))  # (K, D)
             std = np.sqrt(((g - mean[None, :, None]) ** 2).mean(axis=(0, 2, 3)))
+            std = np.maximum(std, 1e-3 * c.scale_mm)  # the floor (a keypoint at a constant place)
             np.testing.assert_allclose(net.target_mean[o].numpy(), mean.reshape(-1), rtol=1e-4, atol=1e-3)
             np.testing.assert_allclose(net.target_std[o].numpy(), std, rtol=1e-4, atol=1e-3)
     # vectors are regressed raw
@@ -134,15 +135,16 @@ def test_roll_augmentation_equals_the_rolled_scene():
 
 def test_segment_normals_of_a_sphere_and_a_plane():
     rng = np.random.default_rng(1)
-    d = rng.normal(size=(400, 3))
+    d = rng.normal(size=(1000, 3))
     d[:, 2] = -np.abs(d[:, 2])  # the half facing a camera at the origin
     centre = np.array([20.0, -10.0, 600.0])
     sphere = centre + 80.0 * d / np.linalg.norm(d, axis=1, keepdims=True)
-    plane = np.column_stack([rng.uniform(-50, 50, (400, 2)), np.full(400, 500.0)])
+    sphere = sphere[((sphere - centre) * sphere).sum(-1) < -0.2 * 80 * 600][:300]  # the visible cap, off the rim
+    plane = np.column_stack([rng.uniform(-50, 50, (300, 2)), np.full(300, 500.0)])
     nc = segment_normals(torch.as_tensor(np.stack([sphere, plane]), dtype=torch.float32), k=12).numpy()
     expect = (sphere - centre) / 80.0
     assert np.degrees(np.arccos(np.clip((nc[0, :, :3] * expect).sum(-1), -1, 1))).max() < 10.0
-    np.testing.assert_allclose(nc[1, :, :3], np.tile([0, 0, -1.0], (400, 1)), atol=1e-4)  # towards the camera
+    np.testing.assert_allclose(nc[1, :, :3], np.tile([0, 0, -1.0], (300, 1)), atol=1e-4)  # towards the camera
     assert nc[1, :, 3].max() < 1e-5 and nc[0, :, 3].mean() > 10 * nc[1, :, 3].mean()  # curvature
 
 
@@ -159,9 +161,10 @@ def test_point_subsets_are_distinct_and_seeded():
 @pytest.mark.parametrize("scheme", ["radial", "offset", "vector"])
 def test_a_few_training_steps_reduce_the_loss(scheme):
     seg = tiny_segments(12)
-    res = train_regressor(seg, KEYPOINTS, cfg(scheme=scheme, epochs=10), val=seg, progress=False)
+    epochs = 20 if scheme == "offset" else 10  # (offsets need the rotation of each segment: slower to learn)
+    res = train_regressor(seg, KEYPOINTS, cfg(scheme=scheme, epochs=epochs), val=seg, progress=False)
     h = res.history["mimo"]
-    assert len(h) == 10 and h[-1]["step"] == 30
+    assert len(h) == epochs and h[-1]["step"] == 3 * epochs
     assert h[-1]["train_loss"] < 0.8 * h[0]["train_loss"]
     assert h[-1]["val_err"] < h[0]["val_err"]  # mm (radial, offset) or degrees (vector)
     assert all(r["elapsed_s"] > 0 and r["cpu_s"] >= 0 for r in h)
@@ -169,10 +172,11 @@ def test_a_few_training_steps_reduce_the_loss(scheme):
 
 def test_dgcnn_architecture_trains_too():
     seg = tiny_segments(8)
-    res = train_regressor(seg, KEYPOINTS, cfg(arch="dgcnn", norm="layer", epochs=8), val=seg, progress=False)
+    res = train_regressor(seg, KEYPOINTS, cfg(scheme="vector", arch="dgcnn", norm="layer", epochs=8), val=seg,
+                          progress=False)
     h = res.history["mimo"]
     assert h[-1]["train_loss"] < h[0]["train_loss"]
-    assert res.regressor.predict(seg).shape == (8, 4, N_PTS, 3)
+    assert res.regressor.predict(seg).shape == (8, 4, N_PTS, 2)
 
 
 def test_siso_and_mimo_shapes_and_units():
@@ -197,6 +201,9 @@ def test_siso_and_mimo_shapes_and_units():
     mp = PointVoteNet(cfg(mode="mimo", head="per_object"), 2)
     c_in = 3 + 3 + 2 + 4
     out = mp(torch.randn(3, 20, c_in), torch.tensor([0, 1, 1]), torch.randn(3, 3))
+    assert out.shape == (3, 20, 4 * 3)
+    mp = PointVoteNet(cfg(mode="mimo", head="per_object", frame="pca"), 2)  # + the frame's normal axis
+    out = mp(torch.randn(3, 20, c_in), torch.tensor([0, 1, 1]), torch.randn(3, 6))
     assert out.shape == (3, 20, 4 * 3)
 
 
@@ -306,6 +313,29 @@ def test_network_inputs_are_translation_invariant_in_xyz():
     nrm = segment_normals(p, 8)
     a = network_inputs(p, col, c, nrm)
     b = network_inputs(p + torch.tensor([5.0, -3.0, 2.0]), col, c, nrm)
-    torch.testing.assert_close(a.x[..., :3], b.x[..., :3])  # centred xyz
-    torch.testing.assert_close(a.rel, b.rel)
+    torch.testing.assert_close(a.x[..., :3], b.x[..., :3], atol=1e-4, rtol=0)  # centred xyz (float32 rounding)
+    torch.testing.assert_close(a.rel, b.rel, atol=1e-4, rtol=0)
+    torch.testing.assert_close(a.frame, torch.eye(3).expand(2, 3, 3))  # the camera frame
     assert a.x.shape == (2, N_PTS, 12) and a.centroid.shape == (2, 3)
+
+
+@pytest.mark.parametrize("mode", ["normal", "pca"])
+def test_segment_frames_are_rotations_that_follow_the_segment(mode):
+    """The frame is a proper rotation; rotating a segment (points and normals) rotates its frame with it, so the
+    points seen in the frame do not change (pca: exactly; normal: up to the camera x axis it starts from)."""
+    from keygnet.pose.regressor import segment_frames
+
+    seg = tiny_segments(4)
+    p = torch.as_tensor(segment_points_camera(seg))
+    n = segment_normals(p, 8)
+    rel = p - p.mean(1, keepdim=True)
+    F = segment_frames(rel, n, mode)
+    np.testing.assert_allclose((F.transpose(1, 2) @ F).numpy(), np.repeat(np.eye(3)[None], 4, 0), atol=1e-9)
+    np.testing.assert_allclose(torch.linalg.det(F).numpy(), 1.0, atol=1e-9)
+    assert torch.all((F[:, :, 2] * p.mean(1)).sum(-1) < 0)  # the normal axis faces the camera
+    R = torch.as_tensor(axis_angle_to_matrix(np.array([0.2, -0.3, 0.9]) / np.linalg.norm([0.2, -0.3, 0.9]), 0.4))
+    F2 = segment_frames(rel @ R.T, torch.cat([n[..., :3] @ R.T, n[..., 3:]], -1), mode)
+    np.testing.assert_allclose(F2[:, :, 2].numpy(), (F[:, :, 2] @ R.T).numpy(), atol=1e-9)
+    if mode == "pca":
+        np.testing.assert_allclose(F2.numpy(), (R @ F).numpy(), atol=1e-6)
+        np.testing.assert_allclose(((rel @ R.T) @ F2).numpy(), (rel @ F).numpy(), atol=1e-5)

@@ -106,7 +106,8 @@ def random_case(vote_type, b=2, k=3, n=24, seed=0):
                                                 ("vector", "js", 3)])
 def test_loss_matches_loop_reference_values_and_gradients(vote_type, metric, k):
     pts, kps, unit, R, t, K, eps = random_case(vote_type, k=k, n=16 if metric != "w1" else 24)
-    cfg = LossConfig(vote_type=vote_type, metric=metric, bins=8, dispersion_weight=1.7)
+    cfg = LossConfig(vote_type=vote_type, metric=metric, bins=8, dispersion_weight=1.7, dispersion_frame="euclidean",
+                     min_separation=0.0)
     fast = keygnet_loss(kps, pts, unit, 2 * unit, cfg, 0.7, 0.3, R, t, K, eps).total
     ref = loop_loss(kps, pts, unit, cfg, 0.7, 0.3, R, t, K, eps)
     assert torch.allclose(fast, ref, rtol=1e-9, atol=1e-10)
@@ -114,14 +115,15 @@ def test_loss_matches_loop_reference_values_and_gradients(vote_type, metric, k):
     g_ref, = torch.autograd.grad(ref, kps)
     assert torch.allclose(g_fast, g_ref, rtol=1e-7, atol=1e-10)
     # every vote type moves the keypoints through its vote term (the official code detaches offset/vector)
-    cfg0 = LossConfig(vote_type=vote_type, metric=metric, bins=8, dispersion_weight=0.0, gp_lambda=0.0)
+    cfg0 = LossConfig(vote_type=vote_type, metric=metric, bins=8, dispersion_weight=0.0, gp_lambda=0.0,
+                      min_separation=0.0, dispersion_frame="euclidean")
     g_vote, = torch.autograd.grad(keygnet_loss(kps, pts, unit, 2 * unit, cfg0, 1.0, 0.0, R, t, K).total, kps)
     assert g_vote.abs().sum() > 0
 
 
 def test_w1_term_equals_scipy_wasserstein_distance():
     pts, kps, unit, R, t, K, eps = random_case("radial", b=1, k=3, n=40, seed=3)
-    cfg = LossConfig(dispersion_weight=0.0, gp_lambda=0.0)
+    cfg = LossConfig(dispersion_weight=0.0, gp_lambda=0.0, min_separation=0.0, dispersion_frame="euclidean")
     val = keygnet_loss(kps, pts, unit, 2 * unit, cfg, 1.0, 0.0).vote.item()
     r = torch.linalg.norm(kps[0, :, None, :] - pts[0, None], dim=-1).detach().numpy() / unit[0].item()
     ref = np.mean([scipy.stats.wasserstein_distance(r[i], r[j]) for i, j in ((0, 1), (0, 2), (1, 2))])
@@ -139,6 +141,28 @@ def test_dispersion_and_separation_floor_by_hand():
     assert separation_penalty(kps, torch.tensor([100.0]), 0.0, 100.0).item() == 0.0
 
 
+def test_box_frame_dispersion_and_the_full_default_loss_by_hand():
+    """Default loss: W1 + box-frame dispersion + separation floor, against a hand computation."""
+    kps = torch.tensor([[[0.0, 0, 0], [10.0, 0, 0], [0, 40.0, 0]]], dtype=torch.float64, requires_grad=True)
+    pts = torch.tensor([[[0.0, 0, 5], [3.0, 1, 2]]], dtype=torch.float64)
+    half = torch.tensor([[5.0, 20.0, 10.0]], dtype=torch.float64)
+    unit, diam = torch.tensor([25.0], dtype=torch.float64), torch.tensor([50.0], dtype=torch.float64)
+    cfg = LossConfig(gp_lambda=0.0)  # defaults: box frame, floor 0.25 x diameter, weight 1000
+    assert cfg.dispersion_frame == "box" and cfg.min_separation == 0.25
+    got = keygnet_loss(kps, pts, unit, diam, cfg, 0.3, 0.7, half_sizes=half).total
+    k, p = kps[0].detach(), pts[0]
+    r = torch.linalg.norm(k[:, None] - p[None], dim=-1) / 25.0
+    s = torch.sort(r, dim=1).values
+    w1 = np.mean([float((s[i] - s[j]).abs().mean()) for i, j in ((0, 1), (0, 2), (1, 2))])
+    box = [math.hypot(10 / 5, 0), math.hypot(0, 40 / 20), math.hypot(10 / 5, 40 / 20)]  # per-axis / half size
+    disp = np.mean([math.exp(-0.5 * d) for d in box])
+    d = [10 / 50, 40 / 50, math.hypot(10, 40) / 50]
+    sep = 1000.0 * np.mean([max(0.25 - x, 0.0) ** 2 for x in d])
+    assert math.isclose(float(got), 0.3 * w1 + 0.7 * 0.3 * disp + sep, rel_tol=1e-9)
+    with pytest.raises(ValueError, match="half box size"):
+        keygnet_loss(kps, pts, unit, diam, cfg, 0.3, 0.7)
+
+
 def test_votes_penalty_is_the_flat_critic_fraction_and_has_no_gradient():
     # identical distributions: CDFs coincide everywhere -> penalty 1; far apart: never -> 0
     s = torch.tensor([[[1.0, 2, 3, 4], [1.0, 2, 3, 4], [11.0, 12, 13, 14]]])
@@ -147,8 +171,8 @@ def test_votes_penalty_is_the_flat_critic_fraction_and_has_no_gradient():
     # pairs (0,1): interpolates equal the samples -> F0 == F1 always; (0,2), (1,2): never
     assert math.isclose(frac.item(), 1.0 / 3.0, rel_tol=1e-6)
     pts, kps, unit, R, t, K, eps = random_case("radial")
-    with_gp = LossConfig(dispersion_weight=0.0, gp_lambda=10.0)
-    no_gp = LossConfig(dispersion_weight=0.0, gp_lambda=0.0)
+    with_gp = LossConfig(dispersion_weight=0.0, gp_lambda=10.0, min_separation=0.0, dispersion_frame="euclidean")
+    no_gp = LossConfig(dispersion_weight=0.0, gp_lambda=0.0, min_separation=0.0, dispersion_frame="euclidean")
     a = keygnet_loss(kps, pts, unit, 2 * unit, with_gp, 1.0, 0.0, gp_eps=eps)
     b = keygnet_loss(kps, pts, unit, 2 * unit, no_gp, 1.0, 0.0, gp_eps=eps)
     ga, = torch.autograd.grad(a.total, kps)

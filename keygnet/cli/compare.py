@@ -21,18 +21,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-keypoints", type=int, default=3)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--dataset", type=Path, help="BOP dataset root (default: the one the cache was made from)")
-    p.add_argument("--dispersion-weight", type=float, nargs="+", default=[0.03, 0.1, 0.3, 1.0],
+    p.add_argument("--dispersion-weight", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.6],
                    help="the sweep of dispersion weights (optimize, and --train)")
     p.add_argument("--keygnet", type=Path, nargs="*", default=[], help="KeyGNet keypoint files (RUN/keypoints.json)")
     p.add_argument("--train", action="store_true", help="train KeyGNet here at every --dispersion-weight")
     p.add_argument("--train-preset", choices=("paper", "cpu"), default="cpu")
     p.add_argument("--train-config", type=Path, help="YAML config for --train")
     p.add_argument("--train-epochs", type=int)
-    p.add_argument("--steps", type=int, default=200, help="direct-optimisation steps")
-    p.add_argument("--max-segments", type=int, default=64, help="training segments per object for optimise/select")
+    p.add_argument("--steps", type=int, default=400, help="direct-optimisation steps")
+    p.add_argument("--max-segments", type=int, default=48, help="training segments per object for optimise/select")
+    p.add_argument("--points", type=int, default=256, help="points per training segment for optimise/select")
     p.add_argument("--candidates", type=int, default=1000, help="random-search candidates per object")
     p.add_argument("--analysis-segments", type=int, default=200, help="held-out segments per object scored")
-    p.add_argument("--min-separation", type=float, default=0.0, help="separation floor in the loss (0 = off)")
+    p.add_argument("--min-separation", type=float, default=0.25, help="separation floor in the loss, x diameter (0 = off)")
+    p.add_argument("--dispersion-frame", choices=("box", "euclidean"), default="box")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None)
     p.set_defaults(func=run)
@@ -56,8 +58,9 @@ def run(args: argparse.Namespace) -> int:
     ds = BopDataset(root)
     cfg = CompareConfig(vote_type=args.vote, num_keypoints=args.num_keypoints,
                         weights=tuple(args.dispersion_weight), seed=args.seed, optimize_steps=args.steps,
-                        optimize_segments=args.max_segments, random_candidates=args.candidates,
-                        analysis_segments=args.analysis_segments, min_separation=args.min_separation)
+                        optimize_segments=args.max_segments, optimize_points=args.points,
+                        random_candidates=args.candidates, analysis_segments=args.analysis_segments,
+                        min_separation=args.min_separation, dispersion_frame=args.dispersion_frame)
     kg = load_keygnet_sets(args.keygnet, ds.obj_ids) if args.keygnet else {}
     if args.train:
         from ..train.config import load_config, preset
@@ -68,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
                 else preset(args.train_preset)
             tc.loss.vote_type, tc.num_keypoints, tc.loss.dispersion_weight = args.vote, args.num_keypoints, w
             tc.loss.min_separation = args.min_separation
+            tc.loss.dispersion_frame = args.dispersion_frame
             tc.seed = args.seed
             if args.train_epochs:
                 tc.epochs = args.train_epochs

@@ -34,11 +34,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="run folder")
     p.add_argument("--mode", choices=("siso", "mimo"), default="mimo", help="one network per object, or one for all")
     p.add_argument("--head", choices=("shared", "per_object"), default="shared", help="MIMO output head")
-    p.add_argument("--epochs", type=int, default=20)
-    p.add_argument("--max-steps", type=int, help="stop each network after this many steps")
-    p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--points", type=int, default=512, help="points per segment per step")
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--preset", choices=("tiny", "small", "paper"), default="small",
+                   help="architecture and budget (keygnet.pose.regressor.PRESETS): tiny = seconds (CI), small = "
+                        "minutes on a CPU (default), paper = GPU-sized; the options below override it")
+    p.add_argument("--epochs", type=int, help="passes over the training segments (default: the preset's)")
+    p.add_argument("--max-steps", type=int, help="stop each network after this many steps (default: the preset's)")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--points", type=int, help="points per segment per step")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--precision", choices=("float32", "bfloat16"),
+                   help="bfloat16: autocast matmuls (about 2x faster on CPUs with AMX / AVX512-BF16)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads while training (0: torch's default)")
     p.add_argument("--scale-mm", type=float, help="input/vote scale (default: largest model half-extent)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="held-out segments for validation")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
@@ -100,7 +106,7 @@ def _keypoints(args: argparse.Namespace, ds, scheme: str):
 
 def run_train(args: argparse.Namespace) -> int:
     from ..keypoints.io import load_keypoints
-    from ..pose.regressor import RegressorConfig, dataset_scale, train_regressor
+    from ..pose.regressor import PRESETS, dataset_scale, regressor_preset, train_regressor
     from ..segments import SegmentSet
 
     seg = SegmentSet.load(args.segments)
@@ -109,10 +115,16 @@ def run_train(args: argparse.Namespace) -> int:
     _, kps = _keypoints(args, ds, scheme)
     train, val = seg.split(args.val_fraction, args.seed) if args.val_fraction > 0 else (seg, None)
     k = len(next(iter(kps.values())))
-    config = RegressorConfig(scheme=scheme, mode=args.mode, head=args.head, num_keypoints=k,
-                             scale_mm=args.scale_mm or dataset_scale(ds.models_info, seg.object_ids),
-                             train_points=args.points, batch_size=args.batch_size, epochs=args.epochs,
-                             max_steps=args.max_steps, lr=args.lr, seed=args.seed, device=args.device)
+    over = {name: v for name, v in (("epochs", args.epochs), ("batch_size", args.batch_size),
+                                    ("train_points", args.points), ("lr", args.lr), ("precision", args.precision))
+            if v is not None}
+    if args.max_steps is not None:
+        over["max_steps"] = args.max_steps
+    elif args.epochs is not None and "max_steps" in PRESETS[args.preset]:
+        over["max_steps"] = None  # --epochs alone: run them all
+    config = regressor_preset(args.preset, scheme=scheme, mode=args.mode, head=args.head, num_keypoints=k,
+                              scale_mm=args.scale_mm or dataset_scale(ds.models_info, seg.object_ids),
+                              seed=args.seed, device=args.device, num_threads=args.threads, **over)
     res = train_regressor(train, kps, config, out_dir=args.out, val=val, resume=args.resume,
                           progress=not args.no_progress, obj_ids=seg.object_ids)
     for name, hist in res.history.items():

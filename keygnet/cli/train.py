@@ -23,12 +23,14 @@ def add_loss_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--gp-form", choices=GP_FORMS, help="penalty on the votes (paper) or on the network input (official)")
     g.add_argument("--units", choices=UNITS, help="loss unit: each object's radius (default) or the dataset scale")
     g.add_argument("--min-separation", type=float, help="separation floor, fraction of the diameter (0 = off)")
+    g.add_argument("--dispersion-frame", choices=("box", "euclidean"),
+                   help="dispersion distances per axis in half box sizes (default) or Euclidean in loss units")
 
 
 def apply_loss_arguments(loss, args: argparse.Namespace) -> None:
     for flag, name in (("dispersion_weight", "dispersion_weight"), ("gamma", "gamma"), ("metric", "metric"),
                        ("gp_lambda", "gp_lambda"), ("gp_form", "gp_form"), ("units", "units"),
-                       ("min_separation", "min_separation")):
+                       ("min_separation", "min_separation"), ("dispersion_frame", "dispersion_frame")):
         v = getattr(args, flag, None)
         if v is not None:
             setattr(loss, name, v)

@@ -23,7 +23,8 @@ _EXPORTS = {
     "VotedKeypoints": "voting", "vote_radial": "voting", "vote_offset": "voting", "vote_vector": "voting",
     "OracleConfig": "oracle", "OracleVotes": "oracle",
     "RegressorConfig": "regressor", "VoteRegressor": "regressor", "train_regressor": "regressor",
-    "dataset_scale": "regressor",
+    "dataset_scale": "regressor", "regressor_preset": "regressor", "PRESETS": "regressor", "TrainResult": "regressor",
+    "time_to_error": "regressor", "constant_baseline_error": "regressor",
     "scheme_keypoints": "targets", "model_centres": "targets",
     "PipelineConfig": "pipeline", "PoseResults": "pipeline", "estimate_poses": "pipeline",
 }

@@ -70,6 +70,7 @@ NORMS = ("batch", "layer", "none")
 LOSSES = ("l1", "smooth_l1", "l2")
 SCHEDULES = ("onecycle", "cosine", "step", "constant")
 TARGET_NORMS = ("keypoint", "scale")
+FRAMES = ("camera", "normal", "pca")
 #: config keys that do not change what a run computes (beyond float rounding): ignored by the resume check
 RUNTIME_KEYS = ("device", "num_threads", "max_time_s")
 
@@ -95,6 +96,7 @@ class RegressorConfig:
     use_centroid: bool = True  # the segment centroid's ray and depth enter the global feature
     use_normals: bool = True  # per-point surface normal (towards the camera) and curvature from the segment's kNN
     normal_k: int = 16  # neighbours for the normals (computed once per segment, on all its points)
+    frame: str = "camera"  # camera | normal | pca: the frame the network sees the segment and predicts votes in
     target_norm: str = "keypoint"  # keypoint: per object and keypoint mean/std; scale: mean / scale_mm
     offset_residual: bool = True  # offset: predict k - c, vote = that - (p - c)
     loss: str = "l1"  # l1 | smooth_l1 | l2
@@ -115,6 +117,7 @@ class RegressorConfig:
     seed: int = 0
     device: str = "cpu"  # cpu | cuda | cuda:N | auto
     num_threads: int = 0  # torch threads while training (0: leave torch's setting)
+    precision: str = "float32"  # float32 | bfloat16 (autocast matmuls; fast on CPUs with AMX / AVX512-BF16, GPUs)
     max_time_s: float | None = None  # stop a network once its training time passes this (not reproducible)
 
     def __post_init__(self) -> None:
@@ -122,7 +125,8 @@ class RegressorConfig:
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "head_widths", tuple(int(w) for w in self.head_widths))
         choices = {"mode": ("siso", "mimo"), "head": ("shared", "per_object"), "arch": ARCHS, "norm": NORMS,
-                   "loss": LOSSES, "lr_schedule": SCHEDULES, "target_norm": TARGET_NORMS}
+                   "loss": LOSSES, "lr_schedule": SCHEDULES, "target_norm": TARGET_NORMS,
+                   "precision": ("float32", "bfloat16"), "frame": FRAMES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
@@ -194,32 +198,76 @@ def resolve_device(device: str) -> torch.device:
 
 
 class Inputs(NamedTuple):
-    """Network inputs of a batch: per-point features x (B, N, C), p - c (B, N, 3) mm, centroid features (B, 3)."""
+    """Network inputs of a batch: per-point features x (B, N, C), p - c (B, N, 3) mm (camera frame), per-segment
+    features (B, 3 or 6), the segment frame F (B, 3, 3) (columns: its axes in camera coordinates) and the image-plane
+    rotation (B, 2, 2) of its first axis."""
 
     x: torch.Tensor
     rel: torch.Tensor
     centroid: torch.Tensor
+    frame: torch.Tensor
+    rot2: torch.Tensor
+
+
+def segment_frames(rel: torch.Tensor, normals: torch.Tensor | None, mode: str) -> torch.Tensor:
+    """Per-segment frames F (B, 3, 3), columns e1, e2, e3 in camera coordinates, from centred points (B, N, 3) and
+    normals (B, N, >= 3): camera = identity; normal: e3 = the mean normal (towards the camera), e1 = the camera x axis
+    made orthogonal to it; pca: e3 as normal, e1 = the main axis of the points projected onto the plane normal to
+    e3, its sign making the third moment along it positive. e2 = e3 x e1 (right-handed)."""
+    B = rel.shape[0]
+    eye = torch.eye(3, dtype=rel.dtype, device=rel.device).expand(B, 3, 3)
+    if mode == "camera":
+        return eye
+    if normals is not None:
+        e3 = normals[..., :3].mean(1)
+    else:  # no normals: towards the camera from the centroid
+        e3 = -(rel.mean(1) + 1.0)
+    e3 = e3 / e3.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    if mode == "normal":
+        a = eye[:, :, 0]
+    else:
+        q = rel - (rel * e3[:, None]).sum(-1, keepdim=True) * e3[:, None]  # projected onto the plane
+        cov = q.transpose(1, 2) @ q / rel.shape[1]
+        _, vecs = torch.linalg.eigh(cov.double())
+        a = vecs[..., 2].to(rel.dtype)  # the largest
+        sgn = torch.sign(((q * a[:, None]).sum(-1) ** 3).sum(-1))
+        a = a * torch.where(sgn == 0, torch.ones_like(sgn), sgn)[:, None]
+    e1 = a - (a * e3).sum(-1, keepdim=True) * e3
+    e1 = e1 / e1.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    e2 = torch.cross(e3, e1, dim=-1)
+    return torch.stack([e1, e2, e3], -1)
+
+
+def image_rotations(frame: torch.Tensor) -> torch.Tensor:
+    """2D rotations (B, 2, 2) by the image-plane angle of each frame's first axis (identity for the camera frame)."""
+    e = frame[:, :2, 0]
+    e = e / e.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    c, s = e[:, 0], e[:, 1]
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
 
 
 @torch.no_grad()
-def segment_normals(points: torch.Tensor, k: int = 16, chunk: int = 64) -> torch.Tensor:
+def segment_normals(points: torch.Tensor, k: int = 16, chunk: int = 256) -> torch.Tensor:
     """Per-point unit normals and curvature (S, N, 4) of camera-frame segments (S, N, 3) mm: the smallest principal
-    axis of each point's k nearest neighbours (itself included), oriented towards the camera (n . p < 0), and the
-    surface variation l0 / (l0 + l1 + l2) (0 on a plane)."""
+    axis of each point's k nearest neighbours (itself included; a KD-tree per segment), oriented towards the camera
+    (n . p < 0), and the surface variation l0 / (l0 + l1 + l2) (0 on a plane)."""
+    from scipy.spatial import cKDTree
+
     S, N, _ = points.shape
     out = torch.zeros(S, N, 4, dtype=points.dtype, device=points.device)
     k = min(k, N)
+    pts = points.detach().cpu().numpy().astype(np.float64)
     for s in range(0, S, chunk):
-        p = points[s:s + chunk].double()
-        idx = knn(p, k)  # (B, N, k)
-        nb = torch.gather(p[:, None].expand(-1, N, -1, -1), 2, idx[..., None].expand(-1, -1, -1, 3))
-        nb = nb - nb.mean(2, keepdim=True)
-        cov = nb.transpose(2, 3) @ nb / k  # (B, N, 3, 3)
-        evals, evecs = torch.linalg.eigh(cov)
+        p = pts[s:s + chunk]
+        idx = np.stack([cKDTree(q).query(q, k)[1].reshape(N, k) for q in p])  # (B, N, k)
+        nb = p[np.arange(len(p))[:, None, None], idx]  # (B, N, k, 3)
+        nb = nb - nb.mean(2, keepdims=True)
+        cov = np.matmul(nb.transpose(0, 1, 3, 2), nb) / k  # (B, N, 3, 3)
+        evals, evecs = np.linalg.eigh(cov)
         n = evecs[..., 0]
-        n = torch.where(((n * p).sum(-1, keepdim=True) > 0), -n, n)
-        curv = evals[..., 0] / evals.sum(-1).clamp_min(1e-12)
-        out[s:s + chunk] = torch.cat([n, curv[..., None]], -1).to(points.dtype)
+        n = np.where(((n * p).sum(-1, keepdims=True) > 0), -n, n)
+        curv = evals[..., 0] / np.clip(evals.sum(-1), 1e-12, None)
+        out[s:s + chunk] = torch.as_tensor(np.concatenate([n, curv[..., None]], -1), dtype=points.dtype)
     return out
 
 
@@ -229,24 +277,34 @@ def network_inputs(points_cam: torch.Tensor, colors: torch.Tensor, config: Regre
     `segment_normals` (B, N, 4) of the same points."""
     centre = points_cam.mean(1, keepdim=True)
     rel = points_cam - centre
-    parts = [rel / config.scale_mm]
+    if config.use_normals and normals is None:
+        raise ValueError("use_normals: pass the segment normals (segment_normals)")
+    F_ = segment_frames(rel, normals, config.frame)
+    parts = [(rel @ F_) / config.scale_mm]  # the points in the segment frame
     if config.use_color:
         parts.append(colors)
     if config.use_rays:
         parts.append(points_cam[..., :2] / points_cam[..., 2:3].clamp_min(1e-6))
     if config.use_normals:
-        if normals is None:
-            raise ValueError("use_normals: pass the segment normals (segment_normals)")
-        parts.append(normals)
+        parts += [normals[..., :3] @ F_, normals[..., 3:]]
     c = centre[:, 0]
     cz = c[:, 2:3].clamp_min(1e-6)
-    centroid = torch.cat([c[:, :2] / cz, cz / 1000.0], -1)
-    return Inputs(torch.cat(parts, -1), rel, centroid)
+    glob = [c[:, :2] / cz, cz / 1000.0]
+    if config.frame != "camera":
+        glob.append(F_[:, :, 2])  # the frame's tilt (its normal axis in the camera frame)
+    rot2 = image_rotations(F_) if config.frame == "pca" else \
+        torch.eye(2, dtype=rel.dtype, device=rel.device).expand(rel.shape[0], 2, 2)
+    return Inputs(torch.cat(parts, -1), rel, torch.cat(glob, -1), F_, rot2)
 
 
 def input_channels(config: RegressorConfig) -> int:
     """Per-point input channels: xyz (3) + rgb (3) + ray (2) + normal and curvature (4)."""
     return 3 + (3 if config.use_color else 0) + (2 if config.use_rays else 0) + (4 if config.use_normals else 0)
+
+
+def segment_channels(config: RegressorConfig) -> int:
+    """Per-segment inputs: the centroid's ray and depth (3) + the frame's normal axis (3, frames other than camera)."""
+    return 3 + (3 if config.frame != "camera" else 0)
 
 
 class MLPLayer(nn.Module):
@@ -291,7 +349,7 @@ class PointVoteNet(nn.Module):
             c_in = w
         local = sum(c.widths)
         self.point = MLPLayer(local, c.global_width, c.norm)
-        g_in = 2 * c.global_width + (3 if c.use_centroid else 0)
+        g_in = 2 * c.global_width + (segment_channels(c) if c.use_centroid else 0)
         self.glob = nn.Sequential(nn.Linear(g_in, c.global_width), nn.LayerNorm(c.global_width), nn.LeakyReLU(0.2))
         self.embed = nn.Embedding(self.num_objects, c.embed_dim) if c.embed_dim > 0 else None
         h0 = c.head_widths[0] if c.head_widths else c.global_width
@@ -322,9 +380,10 @@ class PointVoteNet(nn.Module):
             feats.append(h)
         local = torch.cat(feats, -1) if len(feats) > 1 else feats[0]
         g = self.point(local)
-        parts = [g.amax(1), g.mean(1)]
+        parts = [g.max(1).values, g.mean(1)]  # max(): its backward scatters (B, C); amax compares all (B, N, C)
         if self.config.use_centroid:
-            parts.append(torch.zeros(B, 3, device=x.device, dtype=x.dtype) if centroid is None else centroid)
+            parts.append(torch.zeros(B, segment_channels(self.config), device=x.device, dtype=x.dtype)
+                         if centroid is None else centroid)
         g = self.glob(torch.cat(parts, -1))  # (B, global_width)
         if self.embed is not None:
             g = torch.cat([g, self.embed(obj_index)], -1)
@@ -344,26 +403,43 @@ class PointVoteNet(nn.Module):
         std = self.target_std[obj_index].repeat_interleave(D, dim=1)  # (B, K*D)
         return mean[:, None, :], std[:, None, :]
 
-    def encode(self, votes: torch.Tensor, obj_index: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
-        """GT votes (B, K, N[, D]) mm / unit -> standardised targets (B, N, K * D); rel = p - c (B, N, 3) mm."""
-        y = _flat_votes(votes, self.config)
-        if self.config.scheme == "offset" and self.config.offset_residual:
-            y = y + rel.repeat(1, 1, self.config.num_keypoints)
-        mean, std = self._stats(obj_index)
-        return (y - mean) / std
+    def raw_targets(self, votes: torch.Tensor, inp: Inputs) -> torch.Tensor:
+        """GT votes (B, K, N[, D]) -> unstandardised targets (B, N, K * D): offsets in the segment frame (+ p - c with
+        offset_residual: k - c), vectors in the frame's image rotation, radii as they are."""
+        c = self.config
+        if c.scheme == "offset":
+            votes = votes @ inp.frame[:, None]  # F^T v for row vectors
+            if c.offset_residual:
+                votes = votes + (inp.rel @ inp.frame)[:, None]
+        elif c.scheme == "vector":
+            votes = votes @ inp.rot2[:, None]
+        return _flat_votes(votes, c)
 
-    def decode(self, out: torch.Tensor, obj_index: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
+    def encode(self, votes: torch.Tensor, obj_index: torch.Tensor, inp: Inputs) -> torch.Tensor:
+        """GT votes (B, K, N[, D]) mm / unit -> standardised targets (B, N, K * D)."""
+        mean, std = self._stats(obj_index)
+        return (self.raw_targets(votes, inp) - mean) / std
+
+    def decode(self, out: torch.Tensor, obj_index: torch.Tensor, inp: Inputs) -> torch.Tensor:
         """Network outputs (B, N, K * D) -> votes (B, K, N[, D]) in mm (radial, offset) or unit vectors (vector)."""
         mean, std = self._stats(obj_index)
         y = out * std + mean
         c = self.config
-        if c.scheme == "offset" and c.offset_residual:
-            y = y - rel.repeat(1, 1, c.num_keypoints)
         B, N, _ = y.shape
-        v = y.view(B, N, c.num_keypoints, c.vote_dim).permute(0, 2, 1, 3)
+        v = y.view(B, N, c.num_keypoints, c.vote_dim).permute(0, 2, 1, 3)  # (B, K, N, D)
+        if c.scheme == "radial":
+            return v[..., 0]
         if c.scheme == "vector":
+            v = v @ inp.rot2.transpose(1, 2)[:, None]
             return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
-        return v[..., 0] if c.scheme == "radial" else v
+        if c.offset_residual:
+            v = v - (inp.rel @ inp.frame)[:, None]
+        return v @ inp.frame.transpose(1, 2)[:, None]
+
+
+def autocast(config: RegressorConfig, device: torch.device) -> Any:
+    """The autocast context of config.precision on a device (a no-op for float32)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bfloat16")
 
 
 def _flat_votes(votes: torch.Tensor, config: RegressorConfig) -> torch.Tensor:
@@ -466,10 +542,7 @@ def fit_target_stats(net: PointVoteNet, data: _Data, config: RegressorConfig, ma
         cols = point_subsets(rng, len(rows), N, min(points, N))
         aug = sample_augmentation(rng, len(rows), config.augment_roll_deg, 0.0)
         inp, v, _ = _batch(data, rows, cols, config, aug)
-        y = _flat_votes(v, config)
-        if config.scheme == "offset" and config.offset_residual:
-            y = y + inp.rel.repeat(1, 1, K)
-        y = y.reshape(-1, K, D)
+        y = net.raw_targets(v, inp).reshape(-1, K, D)
         mean = y.mean(0)  # (K, D)
         if config.target_norm == "scale":
             std = torch.full((K,), config.scale_mm, device=y.device)
@@ -567,7 +640,9 @@ class VoteRegressor:
                     torch.as_tensor(nrm_all[r[:, None, None], cols].reshape(-1, P, 4), device=dev)
                 obj = torch.full((pts.shape[0],), oi, dtype=torch.long, device=dev)
                 inp = network_inputs(pts, col, c, nrm)
-                v = net.decode(net(inp.x, obj, inp.centroid), obj, inp.rel).cpu().numpy()
+                with autocast(c, dev):
+                    o = net(inp.x, obj, inp.centroid)
+                v = net.decode(o.float(), obj, inp).cpu().numpy()
                 v = v.reshape(len(r), chunks, *v.shape[1:])  # (B, chunks, K, P[, D])
                 for bi, i in enumerate(r):
                     for ch in range(chunks):
@@ -672,9 +747,10 @@ def _evaluate(net: PointVoteNet, data: _Data, config: RegressorConfig, batch_siz
             rows = np.arange(b, min(S, b + batch_size))
             cols = np.tile(np.arange(P), (len(rows), 1))
             inp, v, oi = _batch(data, rows, cols, config)
-            pred = net(inp.x, oi, inp.centroid)
-            losses += float(vote_loss(pred, net.encode(v, oi, inp.rel), config)) * len(rows)
-            pv = net.decode(pred, oi, inp.rel).cpu().numpy()
+            with autocast(config, data.points.device):
+                pred = net(inp.x, oi, inp.centroid).float()
+            losses += float(vote_loss(pred, net.encode(v, oi, inp), config)) * len(rows)
+            pv = net.decode(pred, oi, inp).cpu().numpy()
             errs += vote_error(pv, v.cpu().numpy(), config.scheme) * len(rows)
             n += len(rows)
     net.train(was)
@@ -746,7 +822,9 @@ def _train_one(name: str, train: _Data, val: _Data | None, num_objects: int, con
             for g in opt.param_groups:
                 g["lr"] = lr
             inp, v, oi = _batch(train, rows, cols, config, aug)
-            loss = vote_loss(net(inp.x, oi, inp.centroid), net.encode(v, oi, inp.rel), config)
+            with autocast(config, device):
+                pred = net(inp.x, oi, inp.centroid)
+            loss = vote_loss(pred.float(), net.encode(v, oi, inp), config)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip > 0:

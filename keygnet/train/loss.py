@@ -54,13 +54,13 @@ class LossConfig:
     bins: int = 32
     bandwidth: float = 1.0
     gamma: float = 0.5
-    dispersion_weight: float = 1.0
+    dispersion_weight: float = 0.3
     gp_lambda: float = 10.0
     gp_form: str = "votes"
     units: str = "object"
-    dispersion_frame: str = "euclidean"  # or "box": distances per axis in units of the object's half box size
-    min_separation: float = 0.0  # fraction of the object diameter; 0 = off
-    separation_weight: float = 100.0
+    dispersion_frame: str = "box"  # or "euclidean" (/ unit): "box" = per axis in units of the object's half box size
+    min_separation: float = 0.25  # fraction of the object diameter; 0 = off
+    separation_weight: float = 1000.0
 
     def __post_init__(self) -> None:
         if self.vote_type not in VOTE_TYPES:

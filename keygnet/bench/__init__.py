@@ -1,0 +1,1 @@
+"""The downstream benchmark: keypoint-voting pose estimation with heuristic vs learned keypoints."""
