@@ -7,12 +7,16 @@ Sets, for one vote type and keypoint count K:
 - random search (the paper's supplementary baseline, scored on the training segments);
 - direct optimisation (keygnet.optimize) for every dispersion weight of the sweep, on the training segments, the
   weights in increasing order, each also started from the previous weight's solution (a continuation path);
+- direct optimisation started from each heuristic set with "keep the start's separation" (keygnet.optimize:
+  every object's closest keypoint pair is held at least `keep_start` x the heuristic's, by a per-object separation
+  floor), one family "optimize from H" per heuristic H, at every weight of `anchor_weights` (`anchored`);
 - KeyGNet read-outs (keypoint files of runs trained with `keygnet train`, or trained here with --train), labelled by
   their dispersion weight.
 All are scored with keygnet.analysis on the HELD-OUT segments: mean pairwise vote distance and minimum pairwise
 keypoint distance (fraction of the diameter) per object. A learned set dominates a heuristic on an object when its
 vote distance is lower and its minimum keypoint distance is at least the heuristic's; for each heuristic and each
 learned family the report lists the dispersion weights (one for all objects) at which it dominates on every object.
+An anchored family is compared only with the heuristic it starts from.
 """
 
 from __future__ import annotations
@@ -51,6 +55,13 @@ class CompareConfig:
     bound_radius: float = 2.0
     min_separation: float = 0.25
     dispersion_frame: str = "box"
+    anchored: bool = False  # also optimise from each heuristic, keeping its closest-pair distance
+    anchor_weights: tuple[float, ...] = (0.001, 0.01, 0.1)
+    keep_start: float = 1.02  # floor = keep_start x the heuristic's closest-pair distance (a margin for the soft floor)
+    anchor_bound_radius: float = 2.5  # x half-diagonal: contains RCVPose's x2 corners (scaled about the origin)
+    anchor_lr: float = 0.01
+    anchor_segments: int = 128
+    reuse: bool = False  # load the sets of OUT/sets/ written by an earlier run with the same settings
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -67,10 +78,16 @@ class CompareResult:
     separation: list[dict[str, Any]]
     config: CompareConfig
     files: dict[str, str] = field(default_factory=dict)
+    anchors: dict[str, str] = field(default_factory=dict)  # anchored family -> the heuristic it starts from
 
 
 def weight_label(w: float) -> str:
     return f"{w:g}"
+
+
+def set_file_name(name: str) -> str:
+    """The file of a set in OUT/sets/."""
+    return name.replace(" ", "_").replace("=", "").replace("+", "_") + ".json"
 
 
 def heuristic_sets(ds, train: SegmentSet, cfg: CompareConfig, obj_ids: list[int]) -> dict[str, KeypointSet]:
@@ -115,12 +132,45 @@ def optimized_sets(ds, train: SegmentSet, cfg: CompareConfig, obj_ids: list[int]
     return out
 
 
+def anchored_sets(ds, train: SegmentSet, cfg: CompareConfig, obj_ids: list[int], heur: dict[str, KeypointSet],
+                  progress: bool = False) -> dict[str, dict[float, KeypointSet]]:
+    """{heuristic: {weight: set}}: direct optimisation from the heuristic, keeping its closest-pair distance."""
+    from .optimize import OptimizeConfig, optimize_keypoints, optimized_keypoint_set
+    from .train.loss import LossConfig
+
+    out: dict[str, dict[float, KeypointSet]] = {}
+    for h, hs in heur.items():
+        if not all(o in hs.keypoints for o in obj_ids):
+            continue
+        out[h] = {}
+        for w in sorted(cfg.anchor_weights):
+            oc = OptimizeConfig(num_keypoints=cfg.num_keypoints, inits=(),
+                                loss=LossConfig(vote_type=cfg.vote_type, metric=cfg.metric, dispersion_weight=w,
+                                                min_separation=cfg.min_separation,
+                                                dispersion_frame=cfg.dispersion_frame),
+                                steps=cfg.optimize_steps, lr=cfg.anchor_lr, lr_final=cfg.anchor_lr / 10,
+                                max_segments=cfg.anchor_segments, points=cfg.optimize_points,
+                                bound_radius=cfg.anchor_bound_radius, seed=cfg.seed, keep_start_separation=cfg.keep_start)
+            res = optimize_keypoints(ds, train, oc, obj_ids, progress=progress,
+                                     extra_starts={h: {o: hs.keypoints[o] for o in obj_ids}})
+            ks = optimized_keypoint_set(ds, res, oc)
+            ks.params["start"] = h
+            out[h][w] = ks
+    return out
+
+
 def domination_table(analysis, heuristics: Sequence[str], families: dict[str, dict[float, str]],
-                     objects: Sequence[int]) -> list[dict[str, Any]]:
-    """For each heuristic and family: the weights at which the family dominates on every object, and per object."""
+                     objects: Sequence[int], anchors: dict[str, str] | None = None) -> list[dict[str, Any]]:
+    """For each heuristic and family: the weights at which the family dominates on every object, and per object.
+
+    anchors {family: heuristic}: a family started from a heuristic is compared with that heuristic only.
+    """
+    anchors = anchors or {}
     rows = []
     for h in heuristics:
         for fam, sets in families.items():
+            if fam in anchors and anchors[fam] != h:
+                continue
             ok_weights, per_w = [], {}
             for w, name in sorted(sets.items()):
                 verdicts = {}
@@ -152,8 +202,11 @@ def separation_table(analysis, families: dict[str, dict[float, str]], objects: S
 
 
 def run_comparison(ds, train: SegmentSet, test: SegmentSet, cfg: CompareConfig, out_dir: str | Path,
-                   keygnet: dict[float, KeypointSet] | None = None, progress: bool = True) -> CompareResult:
-    """Build every set, score them on the held-out segments, write OUT/compare.{md,json}, tradeoff.png, sets/."""
+                   keygnet: dict | None = None, progress: bool = True) -> CompareResult:
+    """Build every set, score them on the held-out segments, write OUT/compare.{md,json}, tradeoff.png, sets/.
+
+    keygnet: {family: {weight: KeyGNet set}} (load_keygnet_sets) or {weight: set} (one family "keygnet").
+    """
     from .analysis import analyze
 
     out = Path(out_dir)
@@ -163,27 +216,56 @@ def run_comparison(ds, train: SegmentSet, test: SegmentSet, cfg: CompareConfig, 
     if not obj_ids:
         raise ConfigError("no object has both training and held-out segments")
     sets: dict[str, KeypointSet] = {}
-    heur = heuristic_sets(ds, train, cfg, obj_ids)
+
+    def built(names: list[str], make):
+        """The sets `names`, from OUT/sets/ when cfg.reuse and all are there, else made by make() -> list."""
+        paths = [out / "sets" / set_file_name(n) for n in names]
+        if cfg.reuse and all(p.is_file() for p in paths):
+            return [load_keypoints(p, obj_ids) for p in paths]
+        return make()
+
+    k = cfg.num_keypoints
+    heur_names = [f"FPS-{k}", *(["RCVPose"] if k <= 8 else []), *(["BBox-min"] if k < 8 else ["BBox"] if k == 8
+                                                                   else []), "Random"]
+    heur = dict(zip(heur_names, built(heur_names, lambda: list(heuristic_sets(ds, train, cfg, obj_ids).values()))))
     sets.update(heur)
     families: dict[str, dict[float, str]] = {"optimize": {}}
-    for w, ks in optimized_sets(ds, train, cfg, obj_ids, progress).items():
-        name = f"Optimize w={weight_label(w)}"
+    ws = sorted(cfg.weights)
+    opt_names = [f"Optimize w={weight_label(w)}" for w in ws]
+    for w, name, ks in zip(ws, opt_names, built(opt_names, lambda: list(optimized_sets(ds, train, cfg, obj_ids,
+                                                                                        progress).values()))):
         sets[name] = ks
         families["optimize"][w] = name
-    if keygnet:
-        families["keygnet"] = {}
-        for w, ks in sorted(keygnet.items()):
-            name = f"KeyGNet w={weight_label(w)}"
+    anchors: dict[str, str] = {}
+    if cfg.anchored:
+        aw = sorted(cfg.anchor_weights)
+        anc_names = [f"{h}+opt w={weight_label(w)}" for h in heur for w in aw]
+
+        def make_anchored():
+            by_h = anchored_sets(ds, train, cfg, obj_ids, heur, progress)
+            return [by_h[h][w] for h in heur for w in aw]
+
+        for name, ks in zip(anc_names, built(anc_names, make_anchored)):
+            h, w = name.split("+opt w=")[0], float(name.split("+opt w=")[1])
+            fam = f"optimize from {h}"
+            families.setdefault(fam, {})[w] = name
+            anchors[fam] = h
             sets[name] = ks
-            families["keygnet"][w] = name
+    for fam, by_w in keygnet_families(keygnet).items():
+        families[fam] = {}
+        tag = "" if fam == "keygnet" else " " + fam.split("(")[1].split(" read-out")[0]
+        for w, ks in sorted(by_w.items()):
+            name = f"KeyGNet{tag} w={weight_label(w)}"
+            sets[name] = ks
+            families[fam][w] = name
     for name, ks in sets.items():
-        save_keypoints(out / "sets" / (name.replace(" ", "_").replace("=", "") + ".json"), ks)
+        save_keypoints(out / "sets" / set_file_name(name), ks)
     analysis = analyze(sets, test, cfg.vote_type, ds.models_info, cfg.metric, cfg.analysis_segments,
                        cfg.analysis_points, cfg.seed)
     objects = [o for o in analysis.objects]
-    dom = domination_table(analysis, list(heur), families, objects)
+    dom = domination_table(analysis, list(heur), families, objects, anchors)
     sep = separation_table(analysis, families, objects)
-    result = CompareResult(analysis, list(heur), families, dom, sep, cfg)
+    result = CompareResult(analysis, list(heur), families, dom, sep, cfg, anchors=anchors)
     analysis.save(out, "analysis")
     result.files["plot"] = str(plot_tradeoff(result, out / "tradeoff.png"))
     md = out / "compare.md"
@@ -205,6 +287,7 @@ def compare_json(r: CompareResult) -> dict[str, Any]:
 
     return clean({"config": r.config.to_dict(), "heuristics": r.heuristics,
                   "families": {f: {weight_label(w): n for w, n in s.items()} for f, s in r.families.items()},
+                  "anchors": r.anchors,
                   "domination": r.domination, "separation": r.separation, "analysis": r.analysis.to_json()})
 
 
@@ -266,6 +349,10 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.4 * nrow), squeeze=False)
     markers = ["o", "s", "^", "D", "v", "P"]
     colors = {"optimize": "tab:blue", "keygnet": "tab:red"}
+    extra = iter(["tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
+    for fam in r.families:
+        if fam not in colors:
+            colors[fam] = next(extra, "tab:gray")
     for ax, obj in zip(axes.flat, panels):
         for i, h in enumerate(r.heuristics):
             if a.has(h, obj):
@@ -278,7 +365,8 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
             if not pts:
                 continue
             xs, ys, ws = zip(*pts)
-            ax.plot(xs, ys, "-o", color=colors.get(fam, None), ms=3, label=f"{fam} (w sweep)")
+            ax.plot(xs, ys, marker="o", color=colors.get(fam, None), ms=3, label=f"{fam} (w sweep)",
+                    ls="--" if fam in r.anchors else "-")
             for x, y, w in pts:
                 ax.annotate(weight_label(w), (x, y), fontsize=6, xytext=(2, 2), textcoords="offset points")
         ax.axvline(MIN_SEPARATION, color="0.7", lw=0.8, ls="--")
@@ -298,13 +386,30 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
     return path
 
 
-def load_keygnet_sets(paths: Sequence[str | Path], known_obj_ids=None) -> dict[float, KeypointSet]:
-    """KeyGNet keypoint files labelled by their params['dispersion_weight']."""
-    out = {}
+def keygnet_family(readout: str | None) -> str:
+    """The family of a KeyGNet read-out: "keygnet" for the default model read-out, else "keygnet (R read-out)"."""
+    return "keygnet" if readout in (None, "model") else f"keygnet ({readout} read-out)"
+
+
+def keygnet_families(keygnet) -> dict[str, dict[float, KeypointSet]]:
+    """{family: {weight: set}} from that or from the older {weight: set} form (all in family "keygnet")."""
+    if not keygnet:
+        return {}
+    if all(isinstance(v, KeypointSet) for v in keygnet.values()):
+        return {"keygnet": dict(keygnet)}
+    return {f: dict(v) for f, v in keygnet.items()}
+
+
+def load_keygnet_sets(paths: Sequence[str | Path], known_obj_ids=None) -> dict[str, dict[float, KeypointSet]]:
+    """KeyGNet keypoint files grouped by read-out (keygnet_family) and labelled by params['dispersion_weight']."""
+    out: dict[str, dict[float, KeypointSet]] = {}
     for p in paths:
         ks = load_keypoints(p, known_obj_ids)
         w = ks.params.get("dispersion_weight")
         if w is None:
             raise ConfigError(f"{p}: keypoint file has no params.dispersion_weight (not a `keygnet train` read-out?)")
-        out[float(w)] = ks
+        fam = keygnet_family(ks.params.get("readout"))
+        if float(w) in out.get(fam, {}):
+            raise ConfigError(f"{p}: two KeyGNet files with dispersion weight {w} and the {fam} read-out")
+        out.setdefault(fam, {})[float(w)] = ks
     return out

@@ -9,6 +9,12 @@ starts are optimised together in one vectorised problem; per object the start wi
 Starts: "fps" (PVNet FPS keypoints), "bbox" (model-box corners -- for fewer than 8 keypoints the corners of minimum
 vote distance -- and RCVPose's x2 corners, pulled into the bound where they lie outside it), "random" (`random_starts` sets uniform in the bound ball, seeded). This is the baseline the paper never
 ran: a network is not needed to find one keypoint set per object.
+
+"Keep the start's separation" (`keep_start_separation` = m > 0): every start gets its own separation floor, m times
+the distance of its closest keypoint pair (measured on the start as given, before it is pulled into the bound), on top
+of the loss's `min_separation`. Started from a heuristic set with m >= 1, the result's closest pair is (up to the soft
+floor's tolerance, which the margin m - 1 absorbs) no closer than the heuristic's: one rule for every object, under
+which only the vote distance can be traded.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from .model.keygnet import ObjectFrames, keypoints_from_raw, raw_from_keypoints
 from .segments import SegmentSet
 from .train.loss import LossConfig, keygnet_loss
 
-INITS: tuple[str, ...] = ("fps", "bbox", "random")
+INITS: tuple[str, ...] = ("fps", "bbox", "random", "bbox-min", "rcvpose")  # "bbox" = "bbox-min" + "rcvpose"
 
 
 @dataclass
@@ -46,16 +52,19 @@ class OptimizeConfig:
     points: int = 256  # per segment (seeded subset)
     fps_samples: int = 100_000  # surface samples of the FPS start
     seed: int = 0
+    keep_start_separation: float = 0.0  # > 0: per start, floor = this x the start's closest-pair distance
 
     def __post_init__(self) -> None:
         self.inits = tuple(self.inits)
         bad = [i for i in self.inits if i not in INITS]
-        if bad or not self.inits:
+        if bad:
             raise ConfigError(f"unknown starts {bad}; expected some of {', '.join(INITS)}")
         if self.num_keypoints < 3:
             raise ConfigError("at least 3 keypoints are needed to recover a pose")
         if self.steps < 0 or self.lr <= 0:
             raise ConfigError("steps must be >= 0 and lr > 0")
+        if self.keep_start_separation < 0:
+            raise ConfigError("keep_start_separation must be >= 0")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -80,7 +89,12 @@ def initial_sets(ds, obj_ids: Sequence[int], config: OptimizeConfig, segments: S
     out: dict[str, dict[int, np.ndarray]] = {}
     if "fps" in config.inits:
         out["fps"] = dict(make_fps_set(ds, k, list(obj_ids), samples=config.fps_samples, seed=config.seed).keypoints)
-    if "bbox" in config.inits:
+    want_min = "bbox" in config.inits or "bbox-min" in config.inits
+    want_rcv = ("bbox" in config.inits or "rcvpose" in config.inits) and k <= 8
+    if want_rcv:  # RCVPose's corners (pulled into the bound by raw_from_keypoints when outside it)
+        out["rcvpose"] = dict(make_bbox_set(ds, k, list(obj_ids), layout="rcvpose", seed=config.seed,
+                                            samples=config.fps_samples).keypoints)
+    if want_min:
         if k < 8 and segments is not None:
             kp = make_bbox_set(ds, k, list(obj_ids), select="min", segments=segments,
                                vote_type=config.loss.vote_type, max_segments=config.max_segments,
@@ -88,9 +102,6 @@ def initial_sets(ds, obj_ids: Sequence[int], config: OptimizeConfig, segments: S
         else:
             kp = make_bbox_set(ds, min(k, 8), list(obj_ids), samples=config.fps_samples)
         sets = dict(kp.keypoints)
-        if k <= 8:  # RCVPose's corners too (pulled into the bound by raw_from_keypoints when outside it)
-            out["rcvpose"] = dict(make_bbox_set(ds, k, list(obj_ids), layout="rcvpose", seed=config.seed,
-                                                samples=config.fps_samples).keypoints)
         if k > 8:  # pad with FPS keypoints
             fps = make_fps_set(ds, k - 8, list(obj_ids), samples=config.fps_samples, seed=config.seed).keypoints
             sets = {o: np.vstack([sets[o], fps[o]]) for o in sets}
@@ -112,6 +123,15 @@ def initial_sets(ds, obj_ids: Sequence[int], config: OptimizeConfig, segments: S
                     sets[o] = frames.centers[r] + 0.9 * radius * rad * v
             out[f"random{s}"] = sets
     return out
+
+
+def min_pair_distance(keypoints: np.ndarray) -> np.ndarray:
+    """Distance (mm) of the closest keypoint pair of each set: (..., K, 3) -> (...)."""
+    kp = np.asarray(keypoints, float)
+    d = np.linalg.norm(kp[..., :, None, :] - kp[..., None, :, :], axis=-1)
+    k = kp.shape[-2]
+    d[..., np.arange(k), np.arange(k)] = np.inf
+    return d.min(axis=(-1, -2))
 
 
 def _subset(seg: SegmentSet, max_segments: int, points: int, seed: int) -> tuple[np.ndarray, ...]:
@@ -143,6 +163,8 @@ def optimize_keypoints(ds, segments: SegmentSet, config: OptimizeConfig, obj_ids
         if all(o in sets for o in ids):
             starts[name] = sets
     names = list(starts)
+    if not names:
+        raise ConfigError("no start: give some inits or extra_starts")
     n_obj, n_st, k = len(ids), len(names), config.num_keypoints
     rows = frames.index(ids)
     centers = torch.as_tensor(frames.centers[rows], dtype=torch.float32, device=dev)
@@ -177,13 +199,18 @@ def optimize_keypoints(ds, segments: SegmentSet, config: OptimizeConfig, obj_ids
     needs_pose = config.loss.vote_type == "vector"
     # the "votes" penalty has no gradient and the "input" one needs a network: neither has a role here
     loss_cfg = LossConfig(**{**config.loss.to_dict(), "gp_lambda": 0.0})
+    floor_seg = None
+    if config.keep_start_separation > 0:
+        floors = torch.as_tensor(config.keep_start_separation * min_pair_distance(init.reshape(-1, k, 3)),
+                                 dtype=torch.float32, device=dev)  # (S*O,) mm, start-major like the problems
+        floor_seg = floors[prob]
 
     def losses(raw_t: torch.Tensor) -> torch.Tensor:
         kps = keypoints_from_raw(raw_t, config.bound, c_rep, r_rep, scale)  # (S*O, K, 3)
         terms = keygnet_loss(kps[prob], P[seg_of], unit_obj[own][seg_of], diam[own][seg_of], loss_cfg,
                              config.alpha, config.beta, R[seg_of] if needs_pose else None,
                              T[seg_of] if needs_pose else None, KK[seg_of] if needs_pose else None,
-                             half_sizes=half[own][seg_of])
+                             half_sizes=half[own][seg_of], floor=floor_seg)
         per = torch.zeros(n_st * n_obj, device=dev).index_add(0, prob, terms.per_segment)
         return per / counts.repeat(n_st)
 

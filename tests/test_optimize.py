@@ -10,7 +10,7 @@ import torch
 from keygnet.bop.dataset import BopDataset
 from keygnet.keypoints.io import load_keypoints
 from keygnet.model.keygnet import ObjectFrames
-from keygnet.optimize import OptimizeConfig, initial_sets, optimize_keypoints
+from keygnet.optimize import OptimizeConfig, initial_sets, min_pair_distance, optimize_keypoints
 from keygnet.train.loss import LossConfig, keygnet_loss
 from keygnet_tiny import make_dataset, make_segments
 
@@ -22,8 +22,8 @@ def tiny(tmp_path_factory):
     return BopDataset(root), seg, root
 
 
-def cfg(w=0.3, steps=60, **kw):
-    return OptimizeConfig(num_keypoints=3, loss=LossConfig(dispersion_weight=w), steps=steps, lr=0.05,
+def cfg(w=0.3, steps=60, lr=0.05, **kw):
+    return OptimizeConfig(num_keypoints=3, loss=LossConfig(dispersion_weight=w), steps=steps, lr=lr,
                           random_starts=2, max_segments=8, points=48, fps_samples=2000, **kw)
 
 
@@ -92,3 +92,29 @@ def test_cli_writes_a_valid_keypoint_file(tiny, tmp_path):
     kp = load_keypoints(tmp_path / "kp.json", [1, 2])
     assert kp.method == "optimize" and kp.vote_type == "radial" and kp.obj_ids == [1, 2]
     assert kp.params["loss"]["dispersion_weight"] == 0.5
+
+
+def test_min_pair_distance_against_a_loop():
+    rng = np.random.default_rng(0)
+    kp = rng.normal(size=(4, 5, 3))
+    ref = [min(np.linalg.norm(k[i] - k[j]) for i in range(5) for j in range(i + 1, 5)) for k in kp]
+    assert np.allclose(min_pair_distance(kp), ref)
+
+
+def test_keep_start_separation_from_a_given_start(tiny):
+    """Started from a set (no configured inits), the closest pair never gets closer than the start's; the loss falls."""
+    ds, seg, _ = tiny
+    frames = ObjectFrames.from_models_info(ds.models_info)
+    start = {o: k for o, k in initial_sets(ds, [1, 2], cfg(inits=("fps",)), seg, frames)["fps"].items()}
+    c = cfg(w=0.001, steps=80, inits=(), keep_start_separation=1.02, lr=0.02)
+    res = optimize_keypoints(ds, seg, c, extra_starts={"fps": start})
+    free = optimize_keypoints(ds, seg, cfg(w=0.001, steps=80, inits=(), lr=0.02), extra_starts={"fps": start})
+    shrank = False
+    for o in (1, 2):
+        assert res.chosen[o] == "fps"
+        assert min_pair_distance(res.keypoints[o]) >= min_pair_distance(start[o])
+        assert object_loss(ds, seg, o, res.keypoints[o], c) < object_loss(ds, seg, o, start[o], c)
+        shrank |= min_pair_distance(free.keypoints[o]) < min_pair_distance(start[o])
+    assert shrank  # without the rule, the vote term does pull the keypoints closer (so the rule is what holds them)
+    with pytest.raises(Exception, match="no start"):
+        optimize_keypoints(ds, seg, cfg(inits=()))

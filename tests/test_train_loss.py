@@ -141,6 +141,23 @@ def test_dispersion_and_separation_floor_by_hand():
     assert separation_penalty(kps, torch.tensor([100.0]), 0.0, 100.0).item() == 0.0
 
 
+def test_per_segment_floor_in_mm_by_hand():
+    """floor (B,) mm raises the fraction-of-diameter floor per segment: f = max(min_separation, floor / diameter)."""
+    kps = torch.tensor([[[0.0, 0, 0], [10.0, 0, 0], [0, 20.0, 0]]] * 2)
+    diam = torch.tensor([100.0, 100.0])
+    floor = torch.tensor([5.0, 21.0])  # below the 15 mm of min_separation 0.15 / above two of the three pairs
+    sep = separation_penalty(kps, diam, 0.15, 100.0, floor)
+    assert math.isclose(sep[0].item(), 100.0 * 0.05 ** 2 / 3, rel_tol=1e-5)  # the 0.15 floor wins
+    assert math.isclose(sep[1].item(), 100.0 * (0.11 ** 2 + 0.01 ** 2) / 3, rel_tol=1e-5)  # 10, 20 mm < 21 mm
+    only = separation_penalty(kps, diam, 0.0, 100.0, floor)  # floor alone (no fraction floor)
+    assert only[0].item() == 0.0 and math.isclose(only[1].item(), sep[1].item(), rel_tol=1e-6)
+    pts = torch.zeros(2, 4, 3)
+    cfg = LossConfig(gp_lambda=0.0, dispersion_weight=0.0, min_separation=0.15, separation_weight=100.0,
+                     dispersion_frame="euclidean")
+    terms = keygnet_loss(kps, pts, diam / 2, diam, cfg, 1.0, 0.0, floor=floor)
+    assert torch.allclose(terms.separation, sep)
+
+
 def test_box_frame_dispersion_and_the_full_default_loss_by_hand():
     """Default loss: W1 + box-frame dispersion + separation floor, against a hand computation."""
     kps = torch.tensor([[[0.0, 0, 0], [10.0, 0, 0], [0, 40.0, 0]]], dtype=torch.float64, requires_grad=True)

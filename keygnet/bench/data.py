@@ -23,6 +23,8 @@ class DataConfig:
     max_objects: int = 6
     depth_noise: float = 0.0  # mm
     objects: tuple[str, ...] = ("lmo",)
+    test_scenes: int | None = None  # None: `scenes`; else the test split is generated apart (OUT/dataset_test)
+    test_images: int | None = None  # None: `images`
 
 
 @dataclass
@@ -32,28 +34,44 @@ class BenchData:
     root: Path
     train: SegmentSet
     test: SegmentSet
+    test_root: Path | None = None  # the dataset holding the test split (None: root)
+
+    @property
+    def test_dataset_root(self) -> Path:
+        """Where the test split lives."""
+        return self.test_root or self.root
 
 
 def prepare_data(out: str | Path, config: DataConfig, workers: int = 1, progress: bool = True) -> BenchData:
-    """Generate (or reuse) OUT/dataset and OUT/segments_{train_pbr,test}.npz; both steps resume when interrupted."""
+    """Generate (or reuse) OUT/dataset (and OUT/dataset_test when the test split has its own sizes) and
+    OUT/segments_{train_pbr,test}.npz; both steps resume when interrupted."""
     out = Path(out)
     if "lmo" in config.objects and default_lmo_root() is None:
         raise ConfigError("the benchmark renders the real LM-O models: set KEYGNET_LMO_SAMPLE to the lmo-sample "
                           "folder (models/, models_eval/) or use objects=('shapes',)")
     root = out / "dataset"
-    synth = SynthConfig(scenes=config.scenes, images=config.images, seed=config.seed, objects=config.objects,
-                        splits=("train_pbr", "test"), min_objects=config.min_objects, max_objects=config.max_objects,
-                        depth_noise=config.depth_noise)
-    generate_dataset(root, synth, workers=workers, progress=progress)
+    common = dict(seed=config.seed, objects=config.objects, min_objects=config.min_objects,
+                  max_objects=config.max_objects, depth_noise=config.depth_noise)
+    separate = config.test_scenes is not None or config.test_images is not None
+    if separate:
+        test_root = out / "dataset_test"
+        generate_dataset(root, SynthConfig(scenes=config.scenes, images=config.images, splits=("train_pbr",),
+                                           **common), workers=workers, progress=progress)
+        generate_dataset(test_root, SynthConfig(scenes=config.test_scenes or config.scenes,
+                                                images=config.test_images or config.images, splits=("test",),
+                                                **common), workers=workers, progress=progress)
+    else:
+        test_root = root
+        generate_dataset(root, SynthConfig(scenes=config.scenes, images=config.images, splits=("train_pbr", "test"),
+                                           **common), workers=workers, progress=progress)
     seg_cfg = SegmentConfig(num_points=config.points, min_visible=config.min_visible, seed=config.seed)
     segs = {}
-    for split in ("train_pbr", "test"):
+    for split, sroot in (("train_pbr", root), ("test", test_root)):
         path = out / f"segments_{split}.npz"
         if path.is_file():
             seg = SegmentSet.load(path)
-            if seg.meta.get("config") == asdict(seg_cfg) and seg.meta.get("dataset") == str(root.resolve()):
+            if seg.meta.get("config") == asdict(seg_cfg) and seg.meta.get("dataset") == str(sroot.resolve()):
                 segs[split] = seg
                 continue
-        segs[split] = extract_segments(root, split, seg_cfg, out=path, workers=workers, progress=progress)
-    return BenchData(root, segs["train_pbr"], segs["test"])
-
+        segs[split] = extract_segments(sroot, split, seg_cfg, out=path, workers=workers, progress=progress)
+    return BenchData(root, segs["train_pbr"], segs["test"], test_root if separate else None)

@@ -26,6 +26,7 @@ COMMAND_MODULES: list[str] = [
     "compare",
     "pose",
     "eval_poses",
+    "bench",
     "demo",
 ]
 

@@ -35,6 +35,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--analysis-segments", type=int, default=200, help="held-out segments per object scored")
     p.add_argument("--min-separation", type=float, default=0.25, help="separation floor in the loss, x diameter (0 = off)")
     p.add_argument("--dispersion-frame", choices=("box", "euclidean"), default="box")
+    p.add_argument("--anchored", action="store_true",
+                   help="also optimise from each heuristic, keeping its closest-pair distance ('optimize from H')")
+    p.add_argument("--anchor-weights", type=float, nargs="+", default=[0.001, 0.01, 0.1],
+                   help="dispersion weights of the anchored families")
+    p.add_argument("--keep-start", type=float, default=1.02,
+                   help="anchored floor: this x the heuristic's closest-pair distance")
+    p.add_argument("--anchor-bound-radius", type=float, default=2.5,
+                   help="bound of the anchored families, x the box half-diagonal (2.5 contains RCVPose's corners)")
+    p.add_argument("--anchor-segments", type=int, default=128, help="training segments per object, anchored families")
+    p.add_argument("--reuse", action="store_true",
+                   help="load the sets already in OUT/sets/ (same settings) instead of rebuilding them, e.g. to add "
+                        "--keygnet files")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default=None)
     p.set_defaults(func=run)
@@ -60,7 +72,10 @@ def run(args: argparse.Namespace) -> int:
                         weights=tuple(args.dispersion_weight), seed=args.seed, optimize_steps=args.steps,
                         optimize_segments=args.max_segments, optimize_points=args.points,
                         random_candidates=args.candidates, analysis_segments=args.analysis_segments,
-                        min_separation=args.min_separation, dispersion_frame=args.dispersion_frame)
+                        min_separation=args.min_separation, dispersion_frame=args.dispersion_frame,
+                        anchored=args.anchored, anchor_weights=tuple(args.anchor_weights), keep_start=args.keep_start,
+                        anchor_bound_radius=args.anchor_bound_radius, anchor_segments=args.anchor_segments,
+                        reuse=args.reuse)
     kg = load_keygnet_sets(args.keygnet, ds.obj_ids) if args.keygnet else {}
     if args.train:
         from ..train.config import load_config, preset
@@ -80,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
             if not done:
                 train_run(tc, train, run_dir, dataset_root=root, resume=(run_dir / "checkpoint.pt").is_file(),
                           device=args.device)
-            kg[float(w)] = load_keypoints(run_dir / "keypoints.json", ds.obj_ids)
+            kg.setdefault("keygnet", {})[float(w)] = load_keypoints(run_dir / "keypoints.json", ds.obj_ids)
     res = run_comparison(ds, train, test, cfg, args.out, kg)
     print(open(res.files["markdown"]).read(), end="")
     print(f"wrote {args.out / 'compare.md'}, {res.files['plot']}")

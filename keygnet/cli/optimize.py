@@ -21,7 +21,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-keypoints", type=int, default=3)
     p.add_argument("--out", type=Path, required=True, help="keypoint file to write (.json)")
     p.add_argument("--dataset", type=Path, help="BOP dataset root (default: the one the cache was made from)")
-    p.add_argument("--init", nargs="+", choices=INITS, default=list(INITS), help="starts (default: all)")
+    p.add_argument("--init", nargs="+", choices=INITS, default=["fps", "bbox", "random"],
+                   help="starts (default fps bbox random; bbox = bbox-min + rcvpose)")
+    p.add_argument("--keep-start-separation", type=float, default=0.0,
+                   help="> 0: each start's closest keypoint pair is kept at least this x its distance at the start "
+                        "(e.g. 1.02 with --init rcvpose: never closer than RCVPose's corners)")
     p.add_argument("--random-starts", type=int, default=4)
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--lr", type=float, default=0.05)
@@ -59,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = OptimizeConfig(num_keypoints=args.num_keypoints, loss=loss, inits=tuple(args.init),
                          random_starts=args.random_starts, steps=args.steps, lr=args.lr,
                          max_segments=args.max_segments, points=args.points, bound=args.bound,
-                         bound_radius=args.bound_radius, seed=args.seed)
+                         bound_radius=args.bound_radius, seed=args.seed,
+                         keep_start_separation=args.keep_start_separation)
     res = optimize_keypoints(ds, seg, cfg, args.objects, device=args.device, progress=True)
     path = save_keypoints(args.out, optimized_keypoint_set(ds, res, cfg))
     for o in res.keypoints:

@@ -27,6 +27,8 @@
   dispersion weight and the vote distance mean the same for a 60 mm ape and a 260 mm driller. "dataset": divided by
   the one dataset scale (the paper / official code). Angular statistics (vector votes) are radians either way.
 - Separation floor (optional, `min_separation` > 0): sep_weight * mean over pairs relu(min_separation - d / diameter)^2.
+  A per-segment floor in mm (`floor`, e.g. "never closer than the start's closest pair", keygnet.optimize) raises it:
+  the floor of a segment is max(min_separation * diameter, floor).
 """
 
 from __future__ import annotations
@@ -146,13 +148,19 @@ def pair_distances(keypoints: torch.Tensor) -> torch.Tensor:
 
 
 def separation_penalty(keypoints: torch.Tensor, diameter: torch.Tensor, min_separation: float,
-                       weight: float) -> torch.Tensor:
-    """weight * mean over pairs relu(min_separation - d / diameter)^2 (B,); zero when min_separation <= 0."""
-    if min_separation <= 0 or weight <= 0:
+                       weight: float, floor: torch.Tensor | None = None) -> torch.Tensor:
+    """weight * mean over pairs relu(f - d / diameter)^2 (B,), f = max(min_separation, floor / diameter).
+
+    floor (B,) mm is an optional per-segment floor; zero when there is no floor (min_separation <= 0, floor None).
+    """
+    if weight <= 0 or (min_separation <= 0 and floor is None):
         return keypoints.new_zeros(keypoints.shape[0])
     i, j = pair_indices(keypoints.shape[1], keypoints.device)
     d = pair_distances(keypoints)[:, i, j] / diameter.view(-1, 1)
-    return weight * torch.relu(min_separation - d).pow(2).mean(-1)
+    f = torch.full_like(diameter, max(min_separation, 0.0))
+    if floor is not None:
+        f = torch.maximum(f, floor.to(diameter.dtype) / diameter)
+    return weight * torch.relu(f.view(-1, 1) - d).pow(2).mean(-1)
 
 
 @torch.no_grad()
@@ -193,13 +201,14 @@ def input_gradient_penalty(raw_fn, points: torch.Tensor, colors: torch.Tensor | 
 def keygnet_loss(keypoints: torch.Tensor, points: torch.Tensor, unit: torch.Tensor, diameter: torch.Tensor,
                  config: LossConfig, alpha: float = 0.7, beta: float = 0.3, R: torch.Tensor | None = None,
                  t: torch.Tensor | None = None, K: torch.Tensor | None = None, gp_eps: torch.Tensor | None = None,
-                 input_penalty: torch.Tensor | None = None, half_sizes: torch.Tensor | None = None) -> LossTerms:
+                 input_penalty: torch.Tensor | None = None, half_sizes: torch.Tensor | None = None,
+                 floor: torch.Tensor | None = None) -> LossTerms:
     """The loss of keypoints (B, K, 3) mm on segments points (B, N, 3) mm of objects with unit and diameter (B,) mm.
 
     R (B, 3, 3), t (B, 3) mm and K (B, 3, 3) are needed for vector votes. gp_eps (B, P, N) are the interpolation
     weights of the "votes" penalty (drawn from torch's global generator when None); input_penalty (B,) is the
     unweighted "input" penalty computed by the caller (it needs the network); half_sizes (B, 3) mm, the objects'
-    half box sizes, are needed by dispersion_frame "box".
+    half box sizes, are needed by dispersion_frame "box"; floor (B,) mm is an optional per-segment separation floor.
     """
     stat = scaled_statistic(config.vote_type, points, keypoints, unit, R, t, K)
     vote = pairwise_vote_distance(stat, config.metric, config.bins, config.bandwidth)
@@ -216,7 +225,7 @@ def keygnet_loss(keypoints: torch.Tensor, points: torch.Tensor, unit: torch.Tens
         penalty = config.gp_lambda * input_penalty
     else:
         penalty = zeros
-    sep = separation_penalty(keypoints, diameter, config.min_separation, config.separation_weight)
+    sep = separation_penalty(keypoints, diameter, config.min_separation, config.separation_weight, floor)
     per = alpha * (vote + penalty) + beta * config.dispersion_weight * disp + sep
     return LossTerms(per.mean(), per, vote, disp, penalty, sep, alpha, beta)
 

@@ -1,0 +1,132 @@
+"""The benchmark's keypoint sets per scheme, computed once and cached as keypoint JSON in DIR/keypoints/.
+
+- heuristic: the anchor's own (RCVPose: 3 of its x2 bbox corners, `layout="rcvpose"`; PVNet / PVN3D: 8 FPS);
+- keygnet: KeyGNet (keygnet.train) trained for the scheme's vote type, read out per object on the full model;
+- keygnet-shared: the same network's single shared set (read-out "shared"; the paper's one set for all objects);
+- optimize: the KeyGNet loss minimised directly over each object's keypoints (keygnet.optimize).
+
+The anchor's centre (PVNet, PVN3D) is added later (`keygnet.pose.targets.scheme_keypoints`), not stored here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ..keypoints.io import KeypointSet, load_keypoints, save_keypoints
+from ..segments import SegmentSet
+from .presets import HEURISTIC, NUM_KEYPOINTS, BenchPreset
+
+VOTE_TYPE: dict[str, str] = {"radial": "radial", "offset": "offset", "vector": "vector"}
+
+
+def set_name(scheme: str, kind: str) -> str:
+    """Display name of a keypoint set: the heuristic's own name (bbox, fps) or the kind."""
+    return HEURISTIC[scheme] if kind == "heuristic" else kind
+
+
+def _per_object_subset(seg: SegmentSet, n: int, seed: int) -> SegmentSet:
+    """At most n segments per object (seeded)."""
+    rng = np.random.default_rng([seed, 11])
+    keep = []
+    for o in seg.object_ids:
+        idx = np.flatnonzero(seg.obj_ids == o)
+        keep.append(idx if len(idx) <= n else np.sort(rng.choice(idx, n, replace=False)))
+    return seg.subset(np.sort(np.concatenate(keep)))
+
+
+def keygnet_config(preset: BenchPreset, vote: str, k: int):
+    """The KeyGNet TrainConfig of a preset: the `cpu` preset with the benchmark's overrides."""
+    from ..model.dgcnn import DGCNNConfig
+    from ..train.config import ScheduleConfig, preset as train_preset
+    from ..train.loss import LossConfig
+
+    base = train_preset("cpu")
+    over = dict(preset.keygnet)
+    epochs = int(over.get("epochs", base.epochs))
+    model = replace(base.model, **preset.keygnet_model) if preset.keygnet_model else base.model
+    assert isinstance(model, DGCNNConfig)
+    return replace(base, num_keypoints=k, loss=LossConfig(vote_type=vote), model=model,
+                   schedule=ScheduleConfig(swap_epoch=max(1, epochs // 2)), seed=preset.data.seed,
+                   **over).validate()
+
+
+def _train_keygnet(out: Path, ds, train: SegmentSet, preset: BenchPreset, scheme: str, progress: bool) -> Path:
+    """Train (or resume) KeyGNet for the scheme's vote type; returns the run directory (best.pt / checkpoint.pt)."""
+    from ..train.trainer import train as train_keygnet
+
+    run = out / "keygnet" / scheme
+    cfg = keygnet_config(preset, VOTE_TYPE[scheme], NUM_KEYPOINTS[scheme])
+    sub = _per_object_subset(train, preset.keygnet_segments, preset.data.seed)
+    dev = "cpu" if preset.device == "cpu" else preset.device
+    train_keygnet(cfg, sub, run, dataset_root=ds.root, resume=True, device=dev, progress=progress,
+                  write_keypoints=True)
+    return run
+
+
+def _shared_readout(run: Path, ds, preset: BenchPreset) -> dict[int, np.ndarray]:
+    """The single shared set of a trained KeyGNet run (read-out "shared" of its best checkpoint)."""
+    from ..train.readout import model_loader, read_out
+    from ..train.trainer import load_checkpoint, model_from_checkpoint
+
+    src = run / "best.pt" if (run / "best.pt").is_file() else run / "checkpoint.pt"
+    net, cfg = model_from_checkpoint(load_checkpoint(src))
+    ro = read_out(net, "shared", model_loader(ds.root), ds.obj_ids, points=cfg.readout_points or cfg.points,
+                  seed=cfg.seed)
+    return ro.keypoints
+
+
+def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, progress: bool = True,
+                  timings: dict[str, float] | None = None) -> dict[tuple[str, str], dict[int, np.ndarray]]:
+    """{(scheme, kind): {obj_id: (K, 3) mm}} for every scheme and kind the preset uses, cached in OUT/keypoints/."""
+    import time
+
+    from ..keypoints.heuristics import make_bbox_set, make_fps_set
+    from ..optimize import OptimizeConfig, optimize_keypoints, optimized_keypoint_set
+    from ..train.loss import LossConfig
+
+    out = Path(out)
+    kdir = out / "keypoints"
+    kdir.mkdir(parents=True, exist_ok=True)
+    kinds = sorted(set(preset.oracle_sets) | set(preset.net_sets), key=lambda k: ("heuristic", "keygnet",
+                                                                                 "keygnet-shared", "optimize").index(k))
+    obj_ids = train.object_ids
+    seed = preset.data.seed
+    sets: dict[tuple[str, str], dict[int, np.ndarray]] = {}
+    timings = {} if timings is None else timings
+    for scheme in preset.schemes:
+        k = NUM_KEYPOINTS[scheme]
+        for kind in kinds:
+            path = kdir / f"{scheme}_{set_name(scheme, kind)}.json"
+            if path.is_file():
+                sets[(scheme, kind)] = dict(load_keypoints(path, known_obj_ids=None).keypoints)
+                continue
+            t0 = time.perf_counter()
+            if kind == "heuristic":
+                if HEURISTIC[scheme] == "bbox":
+                    kp = make_bbox_set(ds, k, obj_ids, layout="rcvpose", seed=seed)
+                else:
+                    kp = make_fps_set(ds, k, obj_ids, seed=seed)
+            elif kind in ("keygnet", "keygnet-shared"):
+                run = _train_keygnet(out, ds, train, preset, scheme, progress)
+                if kind == "keygnet":
+                    kp = load_keypoints(run / "keypoints.json")
+                    kp = KeypointSet({o: kp.keypoints[o] for o in obj_ids}, "keygnet", VOTE_TYPE[scheme], seed,
+                                     str(ds.root), dict(kp.params))
+                else:
+                    shared = _shared_readout(run, ds, preset)
+                    kp = KeypointSet({o: shared[o] for o in obj_ids}, "keygnet", VOTE_TYPE[scheme], seed,
+                                     str(ds.root), {"readout": "shared", "run": str(run)})
+            elif kind == "optimize":
+                cfg = OptimizeConfig(num_keypoints=k, loss=LossConfig(vote_type=VOTE_TYPE[scheme]), seed=seed,
+                                     **preset.optimize)
+                res = optimize_keypoints(ds, train, cfg, obj_ids, progress=progress)
+                kp = optimized_keypoint_set(ds, res, cfg)
+            else:  # pragma: no cover - presets are validated
+                raise ValueError(kind)
+            timings[f"{scheme}_{set_name(scheme, kind)}"] = time.perf_counter() - t0
+            save_keypoints(path, kp)
+            sets[(scheme, kind)] = dict(load_keypoints(path).keypoints)
+    return sets

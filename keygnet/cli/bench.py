@@ -1,0 +1,47 @@
+"""`keygnet bench --preset tiny|small|paper --out DIR`: heuristic vs learned keypoints for keypoint-voting pose."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the bench verb."""
+    p = subparsers.add_parser(
+        "bench", help="the downstream benchmark: heuristic vs KeyGNet keypoints, 3 voting schemes, SISO and MIMO",
+        description="Generate a synthetic BOP dataset of the 8 real LM-O models, compute the keypoint sets "
+                    "(heuristic, KeyGNet, its shared set, direct optimisation; cached in DIR/keypoints/), train the "
+                    "vote regressors (SISO and MIMO) and score oracle and network poses (ADD(S), ADD(S) AUC, BOP AR, "
+                    "keypoint error, training time to a fixed validation error). Writes DIR/results.json, "
+                    "DIR/results.md and plots. A killed run resumes from its finished units (the default).")
+    p.add_argument("--preset", default="small", choices=("tiny", "small", "paper"),
+                   help="sizes and budgets: tiny (CI, < 3 min), small (this 2-core CPU, < 90 min), paper (a GPU)")
+    p.add_argument("--out", type=Path, required=True, help="output folder (resumed when it holds a run)")
+    p.add_argument("--device", default=None, help="cpu | cuda | cuda:N | auto (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the data and every random choice (default 0)")
+    p.add_argument("--schemes", nargs="+", default=None, choices=("radial", "offset", "vector"),
+                   help="voting schemes to run (default: all three)")
+    p.add_argument("--no-resume", dest="resume", action="store_false",
+                   help="refuse to reuse a folder that already holds a run (default: resume it)")
+    p.add_argument("--workers", type=int, default=1, help="processes for data generation (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run, resume=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark and print the pooled table."""
+    from ..bench import get_preset, run_bench
+    from ..bench.report import summary_table
+
+    preset = get_preset(args.preset, seed=args.seed, schemes=tuple(args.schemes) if args.schemes else None,
+                        device=args.device)
+    res = run_bench(args.out, preset, resume=args.resume, progress=not args.quiet, workers=args.workers)
+    for test in ("synth", "real"):
+        t = summary_table(res.rows, test)
+        if t:
+            print(f"\n{test}:\n{t}")
+    print(f"\n{len(res.computed)} units computed, {len(res.rows)} rows")
+    for name, path in res.paths.items():
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,136 @@
+"""keygnet bench: the tiny preset end to end (rows, keys, tables, plots, ranges) and resume without retraining."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from keygnet.bench import get_preset, run_bench
+from keygnet.bench.presets import HEURISTIC, NUM_KEYPOINTS
+from keygnet.bench.report import gap_table, markdown_report, per_object_table, summary_table
+from keygnet.cli import main as cli_main
+from keygnet.errors import ConfigError
+
+REQUIRED = ("scheme", "keypoints", "mode", "obj_id", "add_s", "add_s_auc", "ar", "kp_err_mm", "train_s")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, lmo_root):
+    out = tmp_path_factory.mktemp("bench") / "tiny"
+    rc = cli_main(["bench", "--preset", "tiny", "--out", str(out), "--quiet"])
+    assert rc == 0
+    return out
+
+
+@pytest.mark.slow
+def test_tiny_rows_tables_and_plots(tiny_run):
+    out = tiny_run
+    rows = json.loads((out / "results.json").read_text())
+    preset = get_preset("tiny")
+    objs = sorted(int(o) for o in preset.data.objects)
+    synth = [r for r in rows if r.get("test", "synth") == "synth"]
+    # every scheme x keypoint set x mode has a pooled row and one row per object
+    for scheme in ("radial", "offset", "vector"):
+        heur = HEURISTIC[scheme]
+        for kp in (heur, "keygnet", "keygnet-shared", "optimize"):
+            pooled = [r for r in synth if (r["scheme"], r["keypoints"], r["mode"], r["obj_id"]) ==
+                      (scheme, kp, "oracle", "all")]
+            assert len(pooled) == 1, (scheme, kp)
+            assert pooled[0]["num_keypoints"] == NUM_KEYPOINTS[scheme] + (scheme != "radial")
+        for kp in (heur, "keygnet"):
+            for mode in ("siso", "mimo"):
+                sel = [r for r in synth if (r["scheme"], r["keypoints"], r["mode"]) == (scheme, kp, mode)]
+                assert sorted(str(r["obj_id"]) for r in sel) == sorted(["all", *map(str, objs)]), (scheme, kp, mode)
+                pooled = next(r for r in sel if r["obj_id"] == "all")
+                assert pooled["train_s"] > 0 and pooled["steps"] > 0
+    for r in rows:
+        for k in REQUIRED:
+            assert k in r, k
+        for k in ("add_s", "add_s_auc", "ar"):
+            assert r[k] is not None and 0.0 <= r[k] <= 1.0 and math.isfinite(r[k]), (k, r)
+        assert r["kp_err_mm"] is None or (math.isfinite(r["kp_err_mm"]) and r["kp_err_mm"] >= 0)
+        assert r["train_s"] is not None and r["train_s"] >= 0
+    # the oracle recovers most poses with offset votes (sanity of the whole chain: keypoints, voting, metrics)
+    off = next(r for r in synth if (r["scheme"], r["keypoints"], r["mode"], r["obj_id"]) ==
+               ("offset", "fps", "oracle", "all"))
+    assert off["add_s"] > 0.8
+    md = (out / "results.md").read_text()
+    for needle in ("Summary (pooled over objects)", "SISO − MIMO gap", "radial: ADD(S) per object",
+                   "offset: ADD(S) per object", "vector: ADD(S) per object", "| ape (1) |", "Learned vs heuristic"):
+        assert needle in md, needle
+    for name in ("add_s_per_object.png", "training_curves.png"):
+        assert (out / name).stat().st_size > 1000
+    # the learned keypoints are cached as keypoint JSON
+    for scheme in ("radial", "offset", "vector"):
+        for kp in (HEURISTIC[scheme], "keygnet", "keygnet-shared", "optimize"):
+            assert (out / "keypoints" / f"{scheme}_{kp}.json").is_file()
+    # a BOP CSV per unit
+    assert len(list((out / "estimates").glob("synth__*.csv"))) == 24
+
+
+@pytest.mark.slow
+def test_tiny_resumes_without_retraining(tiny_run):
+    out = tiny_run
+    before = json.loads((out / "results.json").read_text())
+    ckpts = {p: p.stat().st_mtime_ns for p in (out / "nets").rglob("checkpoint.pt")}
+    kps = {p: p.stat().st_mtime_ns for p in (out / "keypoints").glob("*.json")}
+    assert ckpts and kps
+    # a run killed after training but before scoring one unit: that unit is scored again, nothing retrains
+    (out / "units" / "synth__offset__fps__mimo.json").unlink()
+    res = run_bench(out, get_preset("tiny"), progress=False)
+    assert res.computed == ["synth__offset__fps__mimo"]
+    assert res.trained == []
+    assert {p: p.stat().st_mtime_ns for p in ckpts} == ckpts
+    assert {p: p.stat().st_mtime_ns for p in kps} == kps
+    after = json.loads((out / "results.json").read_text())
+    key = lambda r: (r.get("test"), r["scheme"], r["keypoints"], r["mode"], str(r["obj_id"]))  # noqa: E731
+    b = {key(r): r for r in before}
+    a = {key(r): r for r in after}
+    assert a.keys() == b.keys()
+    for k in a:  # deterministic: the re-scored unit gives the same numbers
+        for m in ("add_s", "add_s_auc", "ar"):
+            assert a[k][m] == pytest.approx(b[k][m]), (k, m)
+    # a second full run computes nothing
+    res = run_bench(out, get_preset("tiny"), progress=False)
+    assert res.computed == [] and res.trained == []
+    # another preset into the same folder is refused
+    with pytest.raises(ConfigError):
+        run_bench(out, get_preset("tiny", seed=1), progress=False)
+
+
+def _rows():
+    rows = []
+    for mode, val in (("siso", 0.6), ("mimo", 0.4), ("oracle", 0.9)):
+        for kp, kind, d in (("fps", "heuristic", 0.0), ("keygnet", "keygnet", 0.1)):
+            for o in ("all", 1, 5):
+                rows.append({"test": "synth", "scheme": "offset", "keypoints": kp, "kind": kind, "mode": mode,
+                             "obj_id": o, "add_s": val + d, "add_s_auc": 0.5, "ar": 0.5, "kp_err_mm": 3.0,
+                             "train_s": 1.0})
+    return rows
+
+
+def test_report_tables_layout():
+    rows = _rows()
+    t = per_object_table(rows, "synth", "offset")
+    lines = t.splitlines()
+    assert lines[0].startswith("| object | SISO fps | SISO keygnet | MIMO fps | MIMO keygnet | ORACLE fps")
+    assert [l.split("|")[1].strip() for l in lines[2:]] == ["ape (1)", "can (5)", "mean / pooled"]
+    assert "**70.0**" in lines[2] and "60.0" in lines[2]  # best per mode in bold
+    g = gap_table(rows, "synth")
+    assert "| offset | fps | 60.0 | 40.0 | 20.0 |" in g
+    assert "| offset | keygnet | 70.0 | 50.0 | 20.0 |" in g
+    s = summary_table(rows, "synth")
+    assert s.count("\n") == 1 + 6
+    md = markdown_report(rows, "tiny", 0, "keygnet bench --preset tiny")
+    assert "keygnet wins against fps" in md
+
+
+def test_presets():
+    assert get_preset("small").data.seed == 0 and get_preset("small", seed=3).data.seed == 3
+    assert get_preset("tiny", schemes=("vector", "radial")).schemes == ("radial", "vector")
+    with pytest.raises(ConfigError):
+        get_preset("huge")
+    with pytest.raises(ConfigError):
+        get_preset("tiny", schemes=("nope",))
