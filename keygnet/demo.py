@@ -80,11 +80,9 @@ def masks_picture(ds: BopDataset, split: str, out: Path) -> Path:
 
 def segment_picture(ds: BopDataset, seg: SegmentSet, out: Path, index: int | None = None) -> Path:
     """One segment (object frame, its own colours) over its model's points, as a 3D scatter PNG."""
-    import matplotlib
+    from .plots import pyplot, save_figure, set_axes_equal
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     if index is None:
         index = int(np.argmax(seg.n_visible))
     oid = int(seg.obj_ids[index])
@@ -94,23 +92,12 @@ def segment_picture(ds: BopDataset, seg: SegmentSet, out: Path, index: int | Non
     ax = fig.add_subplot(111, projection="3d")
     ax.scatter(*model_pts.T, s=0.4, c="0.75", alpha=0.4, depthshade=False)
     ax.scatter(*p.T, s=3, c=c, depthshade=False)
-    lo, hi = model_pts.min(0), model_pts.max(0)
-    ctr, r = 0.5 * (lo + hi), 0.5 * float((hi - lo).max())
-    ax.set_xlim(ctr[0] - r, ctr[0] + r)
-    ax.set_ylim(ctr[1] - r, ctr[1] + r)
-    ax.set_zlim(ctr[2] - r, ctr[2] + r)
-    ax.set_box_aspect((1, 1, 1))
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
-    ax.set_zlabel("z (mm)")
+    set_axes_equal(ax, model_pts)
     ax.set_title(f"segment of object {oid}: {seg.num_points} points, object frame\n"
                  f"(scene {seg.scene_ids[index]}, image {seg.im_ids[index]}, visible fraction "
                  f"{seg.visib_fract[index]:.2f})", fontsize=9)
     fig.tight_layout()
-    with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def keypoint_sets(ds: BopDataset, train: SegmentSet, out: Path, cfg: DemoConfig) -> dict[str, Any]:
@@ -171,12 +158,10 @@ def result_picture(ds: BopDataset, test: SegmentSet, sets: dict[str, Any], poses
                    seed: int = 0) -> Path:
     """One PNG: left, each set's keypoints on one model; right, the object's crop of a test image with the GT pose
     (green) and each set's oracle-voted estimate drawn as projected model points (blue, orange)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from .overlay import draw_keypoints, draw_pose
+    from .plots import pyplot, draw_keypoints_3d, save_figure
+
+    plt = pyplot()
 
     names = list(sets)
     i0 = int(np.argmax(test.n_visible))
@@ -184,19 +169,8 @@ def result_picture(ds: BopDataset, test: SegmentSet, sets: dict[str, Any], poses
     pts, _ = ds.model(oid).sample_surface(3000, seed=seed)
     fig = plt.figure(figsize=(13, 5.2))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
-    ax.scatter(*pts.T, s=0.4, c="0.65", alpha=0.4, depthshade=False)
-    allp = [pts]
-    for j, n in enumerate(names):
-        k = np.asarray(sets[n].keypoints[oid])
-        allp.append(k)
-        ax.scatter(*k.T, s=60, c=f"C{j}", marker="o^"[j % 2], edgecolors="k", label=n, depthshade=False)
-    allp = np.concatenate(allp)
-    c, r = 0.5 * (allp.min(0) + allp.max(0)), 0.5 * float(np.ptp(allp, 0).max())
-    for setter, ci in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), c):
-        setter(ci - r, ci + r)
-    ax.set_box_aspect((1, 1, 1))
+    draw_keypoints_3d(ax, pts, {n: sets[n].keypoints[oid] for n in names}, seed=seed)
     ax.set_title(f"radial keypoints of object {oid} (mm, model frame)", fontsize=10)
-    ax.legend(loc="upper left", fontsize=8)
     rec = ds.split("test").scene(sid).image(iid)
     img = rec.rgb()
     gt = rec.gts[int(test.gt_ids[i0])]
@@ -223,10 +197,7 @@ def result_picture(ds: BopDataset, test: SegmentSet, sets: dict[str, Any], poses
     ax2.set_title(f"scene {sid} image {iid}, object {oid}: GT (green) vs oracle-voted estimates (blue, orange)\n"
                   + "; ".join(texts), fontsize=9)
     fig.tight_layout()
-    with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=100)
 
 
 def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict[str, Any]:

@@ -4,13 +4,15 @@ overlaid, one panel per keypoint set, the vote distance in the title) and a 3D v
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .fileio import atomic_path
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot with the non-interactive Agg backend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -23,7 +25,7 @@ def motivation_figure(samples: dict[str, np.ndarray], distances: dict[str, float
                       unit: str = "mm", metric: str = "W1", title: str | None = None, bins: int = 60) -> Path:
     """One panel per keypoint set: the histograms of each keypoint's vote statistic (samples[name]: (K, M)) overlaid
     on a common range, the set's mean pairwise vote distance in the panel title; written as PNG."""
-    plt = _pyplot()
+    plt = pyplot()
     names = list(samples)
     allv = np.concatenate([np.asarray(v).ravel() for v in samples.values()])
     lo, hi = float(np.min(allv)), float(np.max(allv))
@@ -42,23 +44,39 @@ def motivation_figure(samples: dict[str, np.ndarray], distances: dict[str, float
     if title:
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
+    return save_figure(fig, out)
+
+
+def save_figure(fig: Any, out: str | Path, dpi: int = 110) -> Path:
+    """Write a matplotlib figure as PNG atomically (parent folders created) and close it."""
+    plt = pyplot()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=dpi, format="png")
     plt.close(fig)
     return out
 
 
-def keypoints_3d_figure(model_points: np.ndarray, keypoints: dict[str, np.ndarray], out: str | Path,
-                        title: str | None = None, max_points: int = 4000, seed: int = 0) -> Path:
-    """Model points (M, 3) mm in grey and each keypoint set (K, 3) mm in its own colour, equal axes; PNG."""
-    plt = _pyplot()
+def set_axes_equal(ax: Any, points: np.ndarray) -> None:
+    """Equal-scale 3D axes (mm labels) that hold all points (M, 3)."""
+    lo, hi = points.min(0), points.max(0)
+    c, r = 0.5 * (lo + hi), 0.5 * float((hi - lo).max())
+    ax.set_xlim(c[0] - r, c[0] + r)
+    ax.set_ylim(c[1] - r, c[1] + r)
+    ax.set_zlim(c[2] - r, c[2] + r)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+
+
+def draw_keypoints_3d(ax: Any, model_points: np.ndarray, keypoints: dict[str, np.ndarray], max_points: int = 4000,
+                      seed: int = 0) -> None:
+    """On a 3D axis: model points (M, 3) mm in grey, each keypoint set (K, 3) mm in its own colour, equal axes."""
     pts = np.asarray(model_points, dtype=np.float64)
     if len(pts) > max_points:
         pts = pts[np.random.default_rng(seed).choice(len(pts), max_points, replace=False)]
-    fig = plt.figure(figsize=(6, 5.5))
-    ax = fig.add_subplot(111, projection="3d")
     ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.5, c="0.6", alpha=0.4, depthshade=False)
     markers = "o^sDvP*X"
     allp = [pts]
@@ -67,22 +85,17 @@ def keypoints_3d_figure(model_points: np.ndarray, keypoints: dict[str, np.ndarra
         allp.append(k)
         ax.scatter(k[:, 0], k[:, 1], k[:, 2], s=40, c=f"C{i % 10}", marker=markers[i % len(markers)],
                    edgecolors="k", linewidths=0.5, label=name, depthshade=False)
-    allp = np.concatenate(allp)
-    c = 0.5 * (allp.min(0) + allp.max(0))
-    r = 0.5 * float((allp.max(0) - allp.min(0)).max())
-    ax.set_xlim(c[0] - r, c[0] + r)
-    ax.set_ylim(c[1] - r, c[1] + r)
-    ax.set_zlim(c[2] - r, c[2] + r)
-    ax.set_box_aspect((1, 1, 1))
-    ax.set_xlabel("x (mm)")
-    ax.set_ylabel("y (mm)")
-    ax.set_zlabel("z (mm)")
+    set_axes_equal(ax, np.concatenate(allp))
     ax.legend(fontsize=8, loc="upper left")
+
+
+def keypoints_3d_figure(model_points: np.ndarray, keypoints: dict[str, np.ndarray], out: str | Path,
+                        title: str | None = None, max_points: int = 4000, seed: int = 0) -> Path:
+    """Model points (M, 3) mm in grey and each keypoint set (K, 3) mm in its own colour, equal axes; PNG."""
+    plt = pyplot()
+    fig = plt.figure(figsize=(6, 5.5))
+    ax = fig.add_subplot(111, projection="3d")
+    draw_keypoints_3d(ax, model_points, keypoints, max_points, seed)
     if title:
         ax.set_title(title, fontsize=10)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
