@@ -50,13 +50,15 @@ def synthetic_data(b: int, n: int, device: torch.device, seed: int = 0) -> tuple
     d = torch.where((d * view).sum(-1, keepdim=True) < 0, -d, d)
     pts = d * torch.tensor([60.0, 40.0, 30.0])
     cols = torch.rand(b, n, 3, generator=g)
-    frames = ObjectFrames([1], np.zeros((1, 3)), np.array([78.1]), np.array([120.0]), np.array([60.0]))
+    half = torch.tensor([60.0, 40.0, 30.0])
+    frames = ObjectFrames([1], np.zeros((1, 3)), np.array([78.1]), np.array([120.0]), np.array([60.0]),
+                          half.numpy()[None].astype(float))
     R = torch.eye(3).expand(b, 3, 3).contiguous()
     t = torch.tensor([0.0, 0.0, 800.0]).expand(b, 3).contiguous()
     K = torch.tensor([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1.0]]).expand(b, 3, 3).contiguous()
     data = SegmentTensors(pts.to(device), cols.to(device), torch.zeros(b, dtype=torch.long, device=device),
                           torch.full((b,), 60.0, device=device), torch.full((b,), 120.0, device=device),
-                          R.to(device), t.to(device), K.to(device))
+                          R.to(device), t.to(device), K.to(device), half.expand(b, 3).contiguous().to(device))
     return data, frames
 
 
@@ -105,8 +107,12 @@ def run_child(spec: dict) -> dict:
 
 # ----------------------------------------------------------------------------- the loop baseline of the loss
 
-def loop_loss(kps, pts, unit, cfg: LossConfig, alpha, beta, R, t, K, eps):
-    """The same loss, written plainly: a Python loop over segments and over keypoint pairs."""
+def loop_loss(kps, pts, unit, cfg: LossConfig, alpha, beta, R, t, K, eps, half, diam):
+    """The same loss, written plainly: a Python loop over segments and over keypoint pairs.
+
+    Vote term, the "votes" penalty, the dispersion (box frame: per axis in half box sizes `half` (B, 3), or Euclidean
+    in loss units) and the separation floor (fraction of the diameter `diam` (B,)).
+    """
     from keygnet.votes import vote_statistic
 
     total = 0.0
@@ -118,13 +124,19 @@ def loop_loss(kps, pts, unit, cfg: LossConfig, alpha, beta, R, t, K, eps):
                                 R[s:s + 1] if R is not None else None, t[s:s + 1] if t is not None else None,
                                 K[s:s + 1] if K is not None else None)[0, 0]
             stats.append(st / unit[s] if cfg.vote_type in ("radial", "offset") else st)
-        vote, disp, pen, npairs, p = 0.0, 0.0, 0.0, 0, 0
+        vote, disp, pen, sep, npairs, p = 0.0, 0.0, 0.0, 0.0, 0, 0
         for i in range(k):
             for j in range(i + 1, k):
                 a, c = torch.sort(stats[i]).values, torch.sort(stats[j]).values
                 vote = vote + (a - c).abs().mean()
-                dist = torch.sqrt(((kps[s, i] - kps[s, j]) ** 2).sum() + 1e-12) / unit[s]
+                if cfg.dispersion_frame == "box":
+                    dist = torch.sqrt((((kps[s, i] - kps[s, j]) / half[s]) ** 2).sum() + 1e-12)
+                else:
+                    dist = torch.sqrt(((kps[s, i] - kps[s, j]) ** 2).sum() + 1e-12) / unit[s]
                 disp = disp + torch.exp(-cfg.gamma * dist)
+                if cfg.min_separation > 0:
+                    d_frac = torch.sqrt(((kps[s, i] - kps[s, j]) ** 2).sum() + 1e-12) / diam[s]
+                    sep = sep + cfg.separation_weight * torch.relu(cfg.min_separation - d_frac) ** 2
                 with torch.no_grad():
                     x = eps[s, p] * stats[i] + (1 - eps[s, p]) * stats[j]
                     fi = torch.searchsorted(a.detach().contiguous(), x.detach().contiguous(), right=True)
@@ -132,7 +144,8 @@ def loop_loss(kps, pts, unit, cfg: LossConfig, alpha, beta, R, t, K, eps):
                     pen = pen + (fi == fj).float().mean()
                 npairs += 1
                 p += 1
-        total = total + alpha * (vote / npairs + cfg.gp_lambda * pen / npairs) + beta * cfg.dispersion_weight * disp / npairs
+        total = (total + alpha * (vote / npairs + cfg.gp_lambda * pen / npairs)
+                 + beta * cfg.dispersion_weight * disp / npairs + sep / npairs)
     return total / b
 
 
@@ -145,10 +158,11 @@ def bench_loss(vote: str, b: int, n: int, k: int, reps: int, device: torch.devic
     pose = (data.R, data.t, data.K) if vote == "vector" else (None, None, None)
 
     def fast():
-        return keygnet_loss(kps, data.points, data.unit, data.diameter, cfg, 0.7, 0.3, *pose, eps).total
+        return keygnet_loss(kps, data.points, data.unit, data.diameter, cfg, 0.7, 0.3, *pose, eps,
+                            half_sizes=data.half_sizes).total
 
     def slow():
-        return loop_loss(kps, data.points, data.unit, cfg, 0.7, 0.3, *pose, eps)
+        return loop_loss(kps, data.points, data.unit, cfg, 0.7, 0.3, *pose, eps, data.half_sizes, data.diameter)
 
     vf, vs = float(fast().detach()), float(slow().detach())
     res = {"vote": vote, "b": b, "n": n, "k": k, "value_fast": vf, "value_loop": vs}
@@ -173,18 +187,22 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("bench_train.json"))
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's); 1 avoids the "
+                    "oversubscription stalls of a machine shared with other jobs")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--only", choices=("steps", "loss", "penalty"), nargs="*", help="run only these parts")
     args = ap.parse_args()
     if args.child:
         print(json.dumps(step_child(json.loads(args.child))))
         return 0
+    if args.threads:
+        torch.set_num_threads(args.threads)
     dev = torch.device(args.device)
     parts = set(args.only or ("steps", "loss", "penalty"))
     quick = args.quick
     n = 128 if quick else 1024
     reps = 1 if quick else args.reps
-    warm = 0 if quick else 1
+    warm = 0 if quick else 2  # the first steps of a fresh process pay for allocations (measured: 2-5x slower)
     report: dict = {"device": str(dev), "torch": torch.__version__, "threads": torch.get_num_threads(),
                     "quick": quick, "steps": [], "loss": [], "penalty": []}
 
@@ -195,10 +213,12 @@ def main() -> int:
                 for k in ((3,) if quick else (3, 8)):
                     micro = preset(p).micro_batch
                     specs.append({"preset": p, "b": b, "k": k, "n": n, "vote": "radial", "micro": micro,
-                                  "device": args.device, "reps": reps, "warmup": warm})
+                                  "device": args.device, "reps": reps, "warmup": warm,
+                                  **({"threads": args.threads} if args.threads else {})})
             if not quick:  # the paper preset's B = 32 step without gradient accumulation, too
                 specs.append({"preset": p, "b": 32, "k": 3, "n": n, "vote": "radial", "micro": 0,
-                              "device": args.device, "reps": max(1, reps - 1), "warmup": 0})
+                              "device": args.device, "reps": max(1, reps - 1), "warmup": 0,
+                              **({"threads": args.threads} if args.threads else {})})
         print(f"{'preset':7} {'B':>3} {'K':>2} {'micro':>5} {'s/step':>8} {'seg/s':>7} {'peak GB':>8} "
               f"{'vs official':>11}")
         for spec in specs:
@@ -223,7 +243,8 @@ def main() -> int:
         print(f"\n{'penalty':8} {'s/step':>8} {'peak GB':>8}  (paper preset, B=8, K=3)")
         for form in ("votes", "input"):
             spec = {"preset": "paper", "b": 8, "k": 3, "n": n, "vote": "radial", "micro": 8, "gp_form": form,
-                    "device": args.device, "reps": max(1, reps - 1), "warmup": 1}
+                    "device": args.device, "reps": max(1, reps - 1), "warmup": 1,
+                    **({"threads": args.threads} if args.threads else {})}
             r = run_child(spec)
             report["penalty"].append(r)
             print(f"{form:8} {r['step_s']:>8.2f} {r['peak_rss_gb']:>8.2f}")

@@ -116,7 +116,7 @@ def test_report_tables_layout():
     t = per_object_table(rows, "synth", "offset")
     lines = t.splitlines()
     assert lines[0].startswith("| object | SISO fps | SISO keygnet | MIMO fps | MIMO keygnet | ORACLE fps")
-    assert [l.split("|")[1].strip() for l in lines[2:]] == ["ape (1)", "can (5)", "mean / pooled"]
+    assert [l.split("|")[1].strip() for l in lines[2:]] == ["ape (1)", "can (5)", "all (pooled)"]
     assert "**70.0**" in lines[2] and "60.0" in lines[2]  # best per mode in bold
     g = gap_table(rows, "synth")
     assert "| offset | fps | 60.0 | 40.0 | 20.0 |" in g

@@ -109,17 +109,18 @@ def test_soft_histogram_per_row_ranges_and_gradient():
     assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
 
 
-def _hist(n):
-    p = RNG.uniform(0.01, 1, size=n)
-    return p / p.sum()
-
-
 def test_kl_js_ce_match_scipy():
-    p, q = _hist(12), _hist(12)
+    rng = np.random.default_rng(7)
+    p, q = (lambda a: a / a.sum())(rng.uniform(0.01, 1, 12)), (lambda a: a / a.sum())(rng.uniform(0.01, 1, 12))
     tp, tq = torch.tensor(p), torch.tensor(q)
-    assert float(kl_divergence(tp, tq)) == pytest.approx(st.entropy(p, q), rel=1e-6)
-    assert float(js_divergence(tp, tq)) == pytest.approx(jensenshannon(p, q) ** 2, rel=1e-6)
-    assert float(cross_entropy(tp, tq)) == pytest.approx(st.entropy(p) + st.entropy(p, q), rel=1e-6)
+    # exact without the smoothing eps
+    assert float(kl_divergence(tp, tq, eps=0.0)) == pytest.approx(st.entropy(p, q), rel=1e-12)
+    assert float(js_divergence(tp, tq, eps=0.0)) == pytest.approx(jensenshannon(p, q) ** 2, rel=1e-9)
+    assert float(cross_entropy(tp, tq, eps=0.0)) == pytest.approx(st.entropy(p) + st.entropy(p, q), rel=1e-12)
+    # the default eps = 1e-8 per bin moves the values by far less than their size
+    assert float(kl_divergence(tp, tq)) == pytest.approx(st.entropy(p, q), rel=1e-4)
+    assert float(js_divergence(tp, tq)) == pytest.approx(jensenshannon(p, q) ** 2, rel=1e-4)
+    assert float(cross_entropy(tp, tq)) == pytest.approx(st.entropy(p) + st.entropy(p, q), rel=1e-4)
     assert float(kl_divergence(tp, tp)) == pytest.approx(0.0, abs=1e-12)
     assert float(js_divergence(tp, torch.tensor(np.r_[np.zeros(6), np.ones(6) / 6])) <= np.log(2) + 1e-9)
 

@@ -175,7 +175,7 @@ def test_box_frame_dispersion_and_the_full_default_loss_by_hand():
     disp = np.mean([math.exp(-0.5 * d) for d in box])
     d = [10 / 50, 40 / 50, math.hypot(10, 40) / 50]
     sep = 1000.0 * np.mean([max(0.25 - x, 0.0) ** 2 for x in d])
-    assert math.isclose(float(got), 0.3 * w1 + 0.7 * 0.3 * disp + sep, rel_tol=1e-9)
+    assert math.isclose(float(got.detach()), 0.3 * w1 + 0.7 * 0.3 * disp + sep, rel_tol=1e-9)
     with pytest.raises(ValueError, match="half box size"):
         keygnet_loss(kps, pts, unit, diam, cfg, 0.3, 0.7)
 

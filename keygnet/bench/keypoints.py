@@ -38,19 +38,20 @@ def _per_object_subset(seg: SegmentSet, n: int, seed: int) -> SegmentSet:
 
 
 def keygnet_config(preset: BenchPreset, vote: str, k: int):
-    """The KeyGNet TrainConfig of a preset: the `cpu` preset with the benchmark's overrides."""
+    """The KeyGNet TrainConfig of a preset: the training preset `keygnet_base` with the benchmark's overrides."""
     from ..model.dgcnn import DGCNNConfig
     from ..train.config import ScheduleConfig, preset as train_preset
     from ..train.loss import LossConfig
 
-    base = train_preset("cpu")
+    base = train_preset(preset.keygnet_base)
     over = dict(preset.keygnet)
     epochs = int(over.get("epochs", base.epochs))
     model = replace(base.model, **preset.keygnet_model) if preset.keygnet_model else base.model
     assert isinstance(model, DGCNNConfig)
+    # a budget shorter than the preset's alpha/beta swap swaps halfway, so both phases of the loss are trained
+    swap = base.schedule.swap_epoch if epochs > base.schedule.swap_epoch else max(1, epochs // 2)
     return replace(base, num_keypoints=k, loss=LossConfig(vote_type=vote), model=model,
-                   schedule=ScheduleConfig(swap_epoch=max(1, epochs // 2)), seed=preset.data.seed,
-                   **over).validate()
+                   schedule=ScheduleConfig(swap_epoch=swap), seed=preset.data.seed, **over).validate()
 
 
 def _train_keygnet(out: Path, ds, train: SegmentSet, preset: BenchPreset, scheme: str, progress: bool) -> Path:

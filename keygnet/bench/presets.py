@@ -28,7 +28,9 @@ class BenchPreset:
     oracle_sets: tuple[str, ...] = SET_KINDS  # keypoint sets scored with oracle votes
     net_sets: tuple[str, ...] = ("heuristic", "keygnet")  # keypoint sets with trained vote networks
     modes: tuple[str, ...] = MODES
-    # KeyGNet (keygnet.train): TrainConfig fields over the `cpu` preset; trained on at most this many segments/object
+    # KeyGNet (keygnet.train): TrainConfig fields over the training preset `keygnet_base` (cpu | paper); trained on
+    # at most `keygnet_segments` segments per object
+    keygnet_base: str = "cpu"
     keygnet: dict[str, Any] = field(default_factory=dict)
     keygnet_model: dict[str, Any] = field(default_factory=dict)  # DGCNNConfig overrides
     keygnet_segments: int = 60
@@ -48,6 +50,7 @@ class BenchPreset:
     real_lmo: bool = True  # also score on the real LM-O frame when ../shared/data/lmo-sample is found
     eval_errors: tuple[str, ...] = ("vsd", "mssd", "mspd")
     device: str = "cpu"
+    num_threads: int = 0  # torch threads for the whole run (0: leave torch's default); runtime only, like device
 
     def with_overrides(self, **kw: Any) -> BenchPreset:
         """A copy with some fields replaced (schemes, device, seed via data)."""
@@ -82,14 +85,15 @@ PRESETS: dict[str, BenchPreset] = {
         data=DataConfig(scenes=20, images=25, points=512, min_objects=4, max_objects=6, test_scenes=4, test_images=15),
         keygnet=dict(epochs=4, batch_size=16, points=256),
         keygnet_segments=48,
-        optimize=dict(steps=200),
-        regressor=dict(_REG_CPU, epochs=16)),
+        optimize=dict(steps=150, inits=("fps", "bbox"), random_starts=0, max_segments=48, points=128),
+        regressor=dict(_REG_CPU, epochs=16),
+        num_threads=1),  # on 2 cores shared with other jobs one torch thread is ~4x faster per step than two
     # the paper's sizes, for a GPU (not run on this machine)
     "paper": BenchPreset(
         name="paper",
         data=DataConfig(scenes=50, images=100, points=1024, min_objects=4, max_objects=8, test_scenes=10,
                         test_images=50),
-        keygnet=dict(epochs=150, batch_size=32, points=1024),
+        keygnet_base="paper", keygnet=dict(epochs=150, batch_size=32, points=1024),
         keygnet_segments=100_000,
         optimize=dict(steps=300),
         regressor=dict(widths=(64, 128, 256), global_width=1024, head_widths=(256, 128), embed_dim=32,

@@ -24,7 +24,7 @@ def _num(v: Any, fmt: str = ".1f") -> str:
 
 
 def _obj_label(o: Any) -> str:
-    return "mean / pooled" if o == "all" else f"{LMO_NAMES.get(int(o), 'obj')} ({int(o)})"
+    return "all (pooled)" if o == "all" else f"{LMO_NAMES.get(int(o), 'obj')} ({int(o)})"
 
 
 def _sorted_sets(rows: Sequence[Mapping[str, Any]], scheme: str) -> list[str]:
@@ -55,8 +55,8 @@ def per_object_table(rows: Sequence[Mapping[str, Any]], test: str, scheme: str, 
         for (m, s), v in zip(cols, vals):
             txt = _pct(v)
             # bold the best keypoint set within each mode
-            same = [vv for (mm, _), vv in zip(cols, vals) if mm == m and vv is not None]
-            if v is not None and len(same) > 1 and float(v) == max(float(x) for x in same):
+            same = [float(vv) for (mm, _), vv in zip(cols, vals) if mm == m and vv is not None]
+            if v is not None and len(same) > 1 and min(same) < float(v) == max(same):
                 txt = f"**{txt}**"
             cells.append(txt)
         lines.append(f"| {_obj_label(o)} | " + " | ".join(cells) + " |")
@@ -112,7 +112,8 @@ def wins(rows: Sequence[Mapping[str, Any]], test: str = "synth", metric: str = "
         if not heur:
             continue
         h = heur[0]
-        objs = sorted({int(r["obj_id"]) for r in rows if r["obj_id"] != "all" and r["scheme"] == scheme})
+        objs = sorted({int(r["obj_id"]) for r in rows if r["obj_id"] != "all" and r["scheme"] == scheme
+                       and r.get("test", "synth") == test})
         for mode in MODE_ORDER:
             hv = idx.get((test, scheme, h, mode, "all"), {}).get(metric)
             if hv is None:
@@ -198,8 +199,8 @@ def plot_add_per_object(rows: Sequence[Mapping[str, Any]], path: Path, test: str
             ax.set_title(f"{scheme} {mode.upper()}", fontsize=9)
             ax.set_ylabel("ADD(S) %", fontsize=8)
             ax.grid(axis="y", alpha=0.3)
-            if i == 0 and j == 0:
-                ax.legend(fontsize=7)
+            if j == len(modes) - 1:  # the last panel of a row has every set of the scheme
+                ax.legend(fontsize=6, loc="lower right")
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110, format="png")
@@ -208,43 +209,40 @@ def plot_add_per_object(rows: Sequence[Mapping[str, Any]], path: Path, test: str
 
 
 def plot_training_curves(units_dir: Path, path: Path, targets: Mapping[str, float]) -> Path | None:
-    """Validation vote error vs training seconds of every network, one panel per scheme, target dashed."""
+    """Validation vote error vs training seconds, one panel per scheme, one line per keypoint set x mode, target
+    dashed. SISO: at each epoch, the mean over its networks of the error against the sum of their seconds (they
+    train one after the other, so that is the wall-clock time SISO needs to reach that point)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves: dict[str, list[tuple[str, np.ndarray, np.ndarray]]] = {}
+    curves: dict[str, list[tuple[str, str, np.ndarray, np.ndarray]]] = {}
     for f in sorted(Path(units_dir).glob("synth__*.json")):
         d = read_json(f)
         _, scheme, kp, mode = d["unit"].split("__")
-        for net, h in (d.get("history") or {}).items():
-            pts = [(r["elapsed_s"], r["val_err"]) for r in h if "val_err" in r]
-            if pts:
-                a = np.asarray(pts, float)
-                label = f"{kp} {mode}" + ("" if mode == "mimo" else f" {net[-2:]}")
-                curves.setdefault(scheme, []).append((label, a[:, 0], a[:, 1]))
+        hist = [[(r["elapsed_s"], r["val_err"]) for r in h if "val_err" in r] for h in (d.get("history") or {}).values()]
+        hist = [h for h in hist if h]
+        if not hist:
+            continue
+        n = min(len(h) for h in hist)
+        a = np.asarray([h[:n] for h in hist], float)  # (nets, epochs, 2)
+        curves.setdefault(scheme, []).append((kp, mode, a[:, :, 0].sum(0), a[:, :, 1].mean(0)))
     if not curves:
         return None
     schemes = [s for s in ("radial", "offset", "vector") if s in curves]
     fig, axes = plt.subplots(1, len(schemes), figsize=(5 * len(schemes), 3.6), squeeze=False)
     for ax, scheme in zip(axes[0], schemes):
-        colors: dict[str, Any] = {}
-        for label, t, e in curves[scheme]:
-            key = " ".join(label.split()[:2])
-            mimo = "mimo" in label
-            c = colors.setdefault(key, f"C{len(colors)}")
-            ax.plot(t, e, color=c, lw=1.6 if mimo else 0.6, alpha=1.0 if mimo else 0.5,
-                    label=key if label.split()[1] == "mimo" or key not in [l.get_label() for l in ax.lines] else None)
+        colors: dict[str, str] = {}
+        for kp, mode, t, e in sorted(curves[scheme]):
+            c = colors.setdefault(kp, f"C{len(colors)}")
+            ax.plot(t, e, color=c, ls="-" if mode == "mimo" else ":", lw=1.6, marker=".", ms=3,
+                    label=f"{kp} {mode.upper()}")
         if scheme in targets:
             ax.axhline(targets[scheme], ls="--", color="k", lw=0.8, label="target")
-        ax.set(title=f"{scheme}: validation vote error", xlabel="training s",
+        ax.set(title=f"{scheme}: validation vote error", xlabel="training s (SISO: all its networks)",
                ylabel="deg" if scheme == "vector" else "mm")
         ax.grid(alpha=0.3)
-        handles, labels = ax.get_legend_handles_labels()
-        seen = {}
-        for h, l in zip(handles, labels):
-            seen.setdefault(l, h)
-        ax.legend(seen.values(), seen.keys(), fontsize=7)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=110, format="png")

@@ -23,7 +23,7 @@ from ..fileio import read_json, write_json
 from ..segments import SegmentSet
 from .data import prepare_data
 from .keypoints import keypoint_sets, set_name
-from .presets import NUM_KEYPOINTS, BenchPreset
+from .presets import BenchPreset
 
 ROW_KEYS = ("scheme", "keypoints", "mode", "obj_id", "add_s", "add_s_auc", "ar", "kp_err_mm", "train_s")
 
@@ -148,8 +148,9 @@ def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
         if not resume:
             raise ConfigError(f"{out} already holds a benchmark run: resume it (the default) or choose another --out")
         old = read_json(path)
-        a = {k: v for k, v in old.items() if k not in ("schemes", "device")}
-        b = {k: v for k, v in json.loads(json.dumps(mine)).items() if k not in ("schemes", "device")}
+        runtime = ("schemes", "device", "num_threads")
+        a = {k: v for k, v in old.items() if k not in runtime}
+        b = {k: v for k, v in json.loads(json.dumps(mine)).items() if k not in runtime}
         if a != b:
             raise ConfigError(f"{path}: this run's preset differs from the one the directory was made with "
                               f"(preset {old.get('name')!r}, seed {old.get('data', {}).get('seed')}); use another --out")
@@ -170,6 +171,10 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_preset(out, preset, resume)
+    if preset.num_threads > 0:
+        import torch
+
+        torch.set_num_threads(preset.num_threads)
     t_start = time.perf_counter()
     data = prepare_data(out, preset.data, workers=workers, progress=progress)
     ds = BopDataset(data.root)

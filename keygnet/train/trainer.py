@@ -62,7 +62,8 @@ def init_distributed(device: str) -> Dist:
     rank, local = int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0"))
     if dist.is_initialized():
         return Dist(dist.get_rank(), dist.get_world_size(), local, False)
-    backend = "nccl" if device.startswith("cuda") else "gloo"
+    cuda = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
+    backend = "nccl" if cuda else "gloo"
     dist.init_process_group(backend=backend, rank=rank, world_size=world)
     return Dist(rank, world, local, True)
 
