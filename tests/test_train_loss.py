@@ -215,3 +215,25 @@ def test_input_gradient_penalty_analytic_and_differentiable():
 def test_alpha_beta_schedule():
     assert loss_weights(0) == (0.7, 0.3) and loss_weights(49) == (0.7, 0.3) and loss_weights(50) == (0.3, 0.7)
     assert loss_weights(3, (1.0, 0.5), (0.0, 0.5), swap_epoch=3) == (0.5, 0.5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_flat_fraction_cpu_path_equals_batched_searchsorted(dtype):
+    from keygnet.train.loss import critic_flat_fraction, pair_indices
+
+    g = torch.Generator().manual_seed(3)
+    stat = torch.rand(4, 5, 257, generator=g, dtype=dtype) * 50
+    stat[0, 1] = stat[0, 0]  # two identical distributions: flat everywhere
+    stat[1, :, :60] = 7.0  # ties inside and across keypoints
+    i, j = pair_indices(5, "cpu")
+    eps = torch.rand(4, len(i), 257, generator=g, dtype=dtype)
+    eps[2, 0, :10] = 0.0  # interpolates equal to a sample (right=True semantics)
+    s = torch.sort(stat, -1).values
+    x = (eps * stat[:, i] + (1 - eps) * stat[:, j]).contiguous()
+    ref = (torch.searchsorted(s[:, i].contiguous(), x, right=True)
+           == torch.searchsorted(s[:, j].contiguous(), x, right=True)).to(dtype).mean(-1).mean(-1)
+    got = critic_flat_fraction(stat, eps)
+    assert got.dtype == dtype
+    # the same counts; only the order of the averaging differs (a few ulps)
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-12 if dtype == torch.float64 else 1e-6)
+    assert got[0] >= 1.0 / len(i) - 1e-6  # the identical pair contributes a fraction of 1
