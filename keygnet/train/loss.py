@@ -39,7 +39,7 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from ..distributions import METRICS, mean_offdiagonal, pairwise_distance, w1_sorted
+from ..distributions import METRICS, mean_offdiagonal, pairwise_distance, sort_samples, w1_sorted
 from ..votes import VOTE_TYPES, vote_statistic
 
 GP_FORMS: tuple[str, ...] = ("votes", "input", "none")
@@ -123,7 +123,7 @@ def pairwise_vote_distance(stat: torch.Tensor, metric: str = "w1", bins: int = 3
                            bandwidth: float = 1.0) -> torch.Tensor:
     """Mean over keypoint pairs of the distance between vote distributions: stat (B, K, N) -> (B,)."""
     if metric == "w1":
-        s = torch.sort(stat, dim=-1).values
+        s = sort_samples(stat)  # numpy on the CPU (several x faster than torch.sort here), same values and gradient
         i, j = pair_indices(stat.shape[1], stat.device)
         return w1_sorted(s[:, i], s[:, j]).mean(-1)
     return mean_offdiagonal(pairwise_distance(stat, metric, bins, bandwidth))
