@@ -337,10 +337,9 @@ def compare_markdown(r: CompareResult) -> str:
 
 def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
     """Vote distance vs minimum keypoint distance per object (+ mean), heuristics as markers, sweeps as lines."""
-    import matplotlib
+    from .plots import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     a = r.analysis
     panels = [*a.objects, "all"]
@@ -380,10 +379,7 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
     fig.legend(handles, labels, loc="lower center", ncol=min(6, len(labels)), fontsize=7)
     fig.suptitle(f"{r.config.vote_type}, {r.config.num_keypoints} keypoints: trade-off on held-out segments", fontsize=10)
     fig.tight_layout(rect=(0, 0.06, 1, 0.96))
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def keygnet_family(readout: str | None) -> str:

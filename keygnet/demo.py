@@ -23,7 +23,7 @@ import numpy as np
 
 from .bop.dataset import BopDataset
 from .fileio import atomic_path
-from .segments import SegmentConfig, SegmentSet, extract_segments, summarize, write_summary_markdown
+from .segments import SegmentConfig, SegmentSet, cached_segments, summarize, write_summary_markdown
 
 
 @dataclass(frozen=True)
@@ -111,8 +111,9 @@ def keypoint_sets(ds: BopDataset, train: SegmentSet, out: Path, cfg: DemoConfig)
 
     sets = {"RCVPose corners": make_bbox_set(ds, 3, layout="rcvpose", seed=cfg.seed)}
     save_keypoints(out / "keypoints_rcvpose.json", sets["RCVPose corners"])
-    tc = replace(preset("cpu"), num_keypoints=3, epochs=cfg.keygnet_epochs, seed=cfg.seed,
-                 schedule=replace(preset("cpu").schedule, swap_epoch=max(1, cfg.keygnet_epochs // 2)))
+    base = preset("cpu")
+    tc = replace(base, num_keypoints=3, epochs=cfg.keygnet_epochs, seed=cfg.seed,
+                 schedule=replace(base.schedule, swap_epoch=max(1, cfg.keygnet_epochs // 2)))
     res = train_keygnet(tc, train, out / "keygnet", dataset_root=ds.root, resume=True, progress=False)
     sets["KeyGNet"] = load_keypoints(res.keypoints_path)
     return sets
@@ -158,11 +159,12 @@ def result_picture(ds: BopDataset, test: SegmentSet, sets: dict[str, Any], poses
                    seed: int = 0) -> Path:
     """One PNG: left, each set's keypoints on one model; right, the object's crop of a test image with the GT pose
     (green) and each set's oracle-voted estimate drawn as projected model points (blue, orange)."""
+    from .geometry import project, transform_points
+    from .metrics.errors import add
     from .overlay import draw_keypoints, draw_pose
-    from .plots import pyplot, draw_keypoints_3d, save_figure
+    from .plots import draw_keypoints_3d, pyplot, save_figure
 
     plt = pyplot()
-
     names = list(sets)
     i0 = int(np.argmax(test.n_visible))
     oid, sid, iid = int(test.obj_ids[i0]), int(test.scene_ids[i0]), int(test.im_ids[i0])
@@ -180,13 +182,11 @@ def result_picture(ds: BopDataset, test: SegmentSet, sets: dict[str, Any], poses
         pr = poses[n]["poses"]
         m = np.flatnonzero((pr.scene_ids == sid) & (pr.im_ids == iid) & (pr.obj_ids == oid) & (pr.gt_ids == test.gt_ids[i0]))
         if len(m) and pr.ok[m[0]]:
-            img = draw_pose(img, pts[::6], pr.R[m[0]], pr.t[m[0]], rec.K, colors[j % 2])
-            img = draw_keypoints(img, np.asarray(sets[n].keypoints[oid]), pr.R[m[0]], pr.t[m[0]], rec.K, colors[j % 2])
-            from .metrics.errors import add
-            texts.append(f"{n}: ADD {float(add(pr.R[m[0]], pr.t[m[0]], gt.R, gt.t, pts)):.1f} mm")
+            R, t = pr.R[m[0]], pr.t[m[0]]
+            img = draw_pose(img, pts[::6], R, t, rec.K, colors[j % 2])
+            img = draw_keypoints(img, np.asarray(sets[n].keypoints[oid]), R, t, rec.K, colors[j % 2])
+            texts.append(f"{n}: ADD {float(add(R, t, gt.R, gt.t, pts)):.1f} mm")
     img = draw_pose(img, pts[::6], gt.R, gt.t, rec.K, (0, 200, 0))
-    from .geometry import project, transform_points
-
     uv = project(transform_points(pts, gt.R, gt.t), rec.K)
     (u0, v0), (u1, v1) = np.floor(uv.min(0)).astype(int) - 40, np.ceil(uv.max(0)).astype(int) + 40
     h, w = img.shape[:2]
@@ -222,8 +222,8 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig()) -> dict[str, Any]:
     seg_cfg = SegmentConfig(num_points=cfg.num_points, seed=cfg.seed)
     segs = {}
     for split in ("train_pbr", "test"):
-        segs[split] = _timed(f"{split}", lambda s=split: extract_segments(
-            root, s, seg_cfg, out=out / f"segments_{s}.npz", workers=cfg.workers, progress=False))
+        segs[split] = _timed(f"{split}", lambda s=split: cached_segments(
+            root, s, seg_cfg, out / f"segments_{s}.npz", cfg.workers, progress=False))
     rows = summarize(SegmentSet.concatenate(list(segs.values())))
     write_summary_markdown(rows, out / "segments.md")
     _log("")

@@ -350,6 +350,20 @@ def extract_segments(dataset_root: str | Path, split: str, config: SegmentConfig
     return result
 
 
+def cached_segments(dataset_root: str | Path, split: str, config: SegmentConfig, out: str | Path, workers: int = 1,
+                    progress: bool = True) -> SegmentSet:
+    """The segments of a split from the cache `out` when it was made from this dataset and split with this config;
+    otherwise extracted (`extract_segments`, resumable) and cached there."""
+    out = Path(out)
+    if out.is_file():
+        seg = SegmentSet.load(out)
+        m = seg.meta
+        if (m.get("config") == asdict(config) and m.get("dataset") == str(Path(dataset_root).resolve())
+                and m.get("split") == split):
+            return seg
+    return extract_segments(dataset_root, split, config, out=out, workers=workers, progress=progress)
+
+
 def summarize(segments: SegmentSet) -> list[dict[str, Any]]:
     """Per-object rows (obj_id, instances, points, mean visible fraction, mean visible pixels) plus an 'all' row."""
     rows = []

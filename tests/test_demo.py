@@ -32,7 +32,10 @@ def test_demo_runs_the_whole_chain_and_resumes(tmp_path):
     assert all(np.asarray(k).shape == (3, 3) for k in kg.keypoints.values())
     csvs = sorted(out.glob("poses_*.csv"))
     assert len(csvs) == 2 and all(len(read_results(p)) > 0 for p in csvs)
-    # a second run reuses the data, the segments and the finished KeyGNet run: same keypoints, same numbers
+    # a second run reuses the segment caches and the finished KeyGNet run (files not rewritten): same numbers
+    reused = [out / "segments_train_pbr.npz", out / "segments_test.npz", out / "keygnet" / "checkpoint.pt",
+              out / "keygnet" / "log.csv"]
+    stamps = [p.stat().st_mtime_ns for p in reused]
     again = run_demo(out, cfg)
     assert json.dumps(again["keypoints"], sort_keys=True) == json.dumps(summary["keypoints"], sort_keys=True)
-    assert again["seconds"] < summary["seconds"]
+    assert [p.stat().st_mtime_ns for p in reused] == stamps

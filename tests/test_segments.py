@@ -187,3 +187,21 @@ def test_real_lmo_frame_segments_after_derived_masks(lmo_root, tmp_path):
         m = ds.model(int(seg.obj_ids[i]))
         d = surface_distances(seg.points[i], m.vertices, m.faces)
         assert np.median(d) < 4.0, (seg.obj_ids[i], np.median(d))
+
+
+def test_cached_segments_reuse_a_matching_cache_and_redo_any_other(synth_root, tmp_path, monkeypatch):
+    import keygnet.segments as segmod
+
+    cfg = SegmentConfig(num_points=64, seed=1)
+    path = tmp_path / "c.npz"
+    first = segmod.cached_segments(synth_root, "test", cfg, path, progress=False)
+    calls = []
+    real = segmod.extract_segments
+    monkeypatch.setattr(segmod, "extract_segments", lambda *a, **k: calls.append(a) or real(*a, **k))
+    again = segmod.cached_segments(synth_root, "test", cfg, path, progress=False)
+    assert calls == [] and np.array_equal(again.points, first.points)  # same dataset, split, config: read back
+    other = segmod.cached_segments(synth_root, "test", SegmentConfig(num_points=64, seed=2), path, progress=False)
+    assert len(calls) == 1 and not np.array_equal(other.points, first.points)  # another config: extracted again
+    assert SegmentSet.load(path).meta["config"]["seed"] == 2  # and the cache now holds it
+    segmod.cached_segments(synth_root, "train_pbr", SegmentConfig(num_points=64, seed=2), path, progress=False)
+    assert len(calls) == 2  # another split: extracted again

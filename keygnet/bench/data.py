@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..bop.synth import SynthConfig, default_lmo_root, generate_dataset
 from ..errors import ConfigError
-from ..segments import SegmentConfig, SegmentSet, extract_segments
+from ..segments import SegmentConfig, SegmentSet, cached_segments
 
 
 @dataclass(frozen=True)
@@ -65,13 +65,6 @@ def prepare_data(out: str | Path, config: DataConfig, workers: int = 1, progress
         generate_dataset(root, SynthConfig(scenes=config.scenes, images=config.images, splits=("train_pbr", "test"),
                                            **common), workers=workers, progress=progress)
     seg_cfg = SegmentConfig(num_points=config.points, min_visible=config.min_visible, seed=config.seed)
-    segs = {}
-    for split, sroot in (("train_pbr", root), ("test", test_root)):
-        path = out / f"segments_{split}.npz"
-        if path.is_file():
-            seg = SegmentSet.load(path)
-            if seg.meta.get("config") == asdict(seg_cfg) and seg.meta.get("dataset") == str(sroot.resolve()):
-                segs[split] = seg
-                continue
-        segs[split] = extract_segments(sroot, split, seg_cfg, out=path, workers=workers, progress=progress)
+    segs = {split: cached_segments(sroot, split, seg_cfg, out / f"segments_{split}.npz", workers, progress)
+            for split, sroot in (("train_pbr", root), ("test", test_root))}
     return BenchData(root, segs["train_pbr"], segs["test"], test_root if separate else None)

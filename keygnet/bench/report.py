@@ -8,6 +8,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..fileio import atomic_path, read_json
+from ..plots import pyplot, save_figure
 
 LMO_NAMES: dict[int, str] = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue",
                              12: "holepuncher"}
@@ -171,9 +172,7 @@ def markdown_report(rows: Sequence[Mapping[str, Any]], preset_name: str, seed: i
 
 def plot_add_per_object(rows: Sequence[Mapping[str, Any]], path: Path, test: str = "synth") -> Path | None:
     """Bars of ADD(S) per object, one panel per scheme x mode, one bar per keypoint set."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     idx = _index(rows)
     schemes = [s for s in ("radial", "offset", "vector") if any(r["scheme"] == s for r in rows)]
@@ -202,19 +201,14 @@ def plot_add_per_object(rows: Sequence[Mapping[str, Any]], path: Path, test: str
             if j == len(modes) - 1:  # the last panel of a row has every set of the scheme
                 ax.legend(fontsize=6, loc="lower right")
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_training_curves(units_dir: Path, path: Path, targets: Mapping[str, float]) -> Path | None:
     """Validation vote error vs training seconds, one panel per scheme, one line per keypoint set x mode, target
     dashed. SISO: at each epoch, the mean over its networks of the error against the sum of their seconds (they
     train one after the other, so that is the wall-clock time SISO needs to reach that point)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     curves: dict[str, list[tuple[str, str, np.ndarray, np.ndarray]]] = {}
     for f in sorted(Path(units_dir).glob("synth__*.json")):
@@ -244,10 +238,7 @@ def plot_training_curves(units_dir: Path, path: Path, targets: Mapping[str, floa
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_report(out: Path, rows: Sequence[Mapping[str, Any]], preset, units_dir: Path | None = None,

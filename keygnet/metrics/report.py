@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from ..fileio import atomic_path, write_json
+from ..plots import pyplot, save_figure
 from .auc import recall_curve
 
 
@@ -48,9 +49,7 @@ def markdown_table(scores: dict[str, Any]) -> str:
 
 def plot_curves(scores: dict[str, Any], path: str | Path, add_errors: dict[str, Any] | None = None) -> Path:
     """Recall-vs-threshold curves (VSD, MSSD, MSPD, ADD(S)) as a PNG."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     path = Path(path)
     rec = scores.get("recalls", {})
@@ -79,10 +78,7 @@ def plot_curves(scores: dict[str, Any], path: str | Path, add_errors: dict[str, 
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def write_report(scores: dict[str, Any], out_dir: str | Path) -> dict[str, Path]:
