@@ -22,6 +22,7 @@ An anchored family is compared only with the heuristic it starts from.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -253,9 +254,11 @@ def run_comparison(ds, train: SegmentSet, test: SegmentSet, cfg: CompareConfig, 
             sets[name] = ks
     for fam, by_w in keygnet_families(keygnet).items():
         families[fam] = {}
-        tag = "" if fam == "keygnet" else " " + fam.split("(")[1].split(" read-out")[0]
+        anchor = parse_keygnet_family(fam)[1]
+        if anchor:
+            anchors[fam] = anchor
         for w, ks in sorted(by_w.items()):
-            name = f"KeyGNet{tag} w={weight_label(w)}"
+            name = keygnet_set_name(fam, w)
             sets[name] = ks
             families[fam][w] = name
     for name, ks in sets.items():
@@ -382,9 +385,26 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
     return save_figure(fig, path, dpi=120)
 
 
-def keygnet_family(readout: str | None) -> str:
-    """The family of a KeyGNet read-out: "keygnet" for the default model read-out, else "keygnet (R read-out)"."""
-    return "keygnet" if readout in (None, "model") else f"keygnet ({readout} read-out)"
+def keygnet_family(readout: str | None, anchor: str | None = None) -> str:
+    """The family of a KeyGNet read-out: "keygnet" for the default model read-out, else "keygnet (R read-out)";
+    " from H" appended for a run trained with the separation floor of keypoint set H (`train --keep-separation-of`)."""
+    base = "keygnet" if readout in (None, "model") else f"keygnet ({readout} read-out)"
+    return f"{base} from {anchor}" if anchor else base
+
+
+def parse_keygnet_family(fam: str) -> tuple[str | None, str | None]:
+    """(read-out or None for the model read-out, anchor or None) of a keygnet_family name."""
+    m = re.fullmatch(r"keygnet(?: \((\w+) read-out\))?(?: from (.+))?", fam)
+    if m is None:
+        raise ConfigError(f"not a KeyGNet family name: {fam!r}")
+    return m.group(1), m.group(2)
+
+
+def keygnet_set_name(fam: str, weight: float) -> str:
+    """The set name of a KeyGNet family at a dispersion weight, e.g. "KeyGNet segments from RCVPose w=0.3"."""
+    readout, anchor = parse_keygnet_family(fam)
+    return ("KeyGNet" + (f" {readout}" if readout else "") + (f" from {anchor}" if anchor else "")
+            + f" w={weight_label(weight)}")
 
 
 def keygnet_families(keygnet) -> dict[str, dict[float, KeypointSet]]:
@@ -404,7 +424,7 @@ def load_keygnet_sets(paths: Sequence[str | Path], known_obj_ids=None) -> dict[s
         w = ks.params.get("dispersion_weight")
         if w is None:
             raise ConfigError(f"{p}: keypoint file has no params.dispersion_weight (not a `keygnet train` read-out?)")
-        fam = keygnet_family(ks.params.get("readout"))
+        fam = keygnet_family(ks.params.get("readout"), ks.params.get("separation_anchor") or None)
         if float(w) in out.get(fam, {}):
             raise ConfigError(f"{p}: two KeyGNet files with dispersion weight {w} and the {fam} read-out")
         out.setdefault(fam, {})[float(w)] = ks

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from keygnet.bop.dataset import BopDataset
-from keygnet.compare import (CompareConfig, domination_table, keygnet_families, load_keygnet_sets,
-                             run_comparison, set_file_name)
+from keygnet.compare import (CompareConfig, domination_table, keygnet_families, keygnet_family, keygnet_set_name,
+                             load_keygnet_sets, parse_keygnet_family, run_comparison, set_file_name)
 from keygnet.keypoints.io import KeypointSet, save_keypoints
 from keygnet_tiny import make_dataset, make_segments
 
@@ -51,6 +51,22 @@ def test_keygnet_files_are_grouped_by_readout(tmp_path):
     assert set_file_name("RCVPose+opt w=0.01") == "RCVPose_opt_w0.01.json"
 
 
+def test_keygnet_runs_with_a_separation_anchor_form_their_own_family(tmp_path):
+    kp = {1: np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0]])}
+    params = {"dispersion_weight": 0.3, "readout": "model", "separation_anchor": "RCVPose"}
+    save_keypoints(tmp_path / "a.json", KeypointSet(kp, "keygnet", "radial", 0, "x", params=params))
+    save_keypoints(tmp_path / "s.json", KeypointSet(kp, "keygnet", "radial", 0, "x",
+                                                    params={**params, "readout": "segments"}))
+    fams = load_keygnet_sets([tmp_path / "a.json", tmp_path / "s.json"], [1])
+    assert set(fams) == {"keygnet from RCVPose", "keygnet (segments read-out) from RCVPose"}
+    for readout, anchor in ((None, None), ("segments", None), (None, "RCVPose"), ("segments", "BBox-min")):
+        assert parse_keygnet_family(keygnet_family(readout, anchor)) == (readout, anchor)
+    assert keygnet_set_name("keygnet (segments read-out) from BBox-min", 0.3) == "KeyGNet segments from BBox-min w=0.3"
+    assert keygnet_set_name("keygnet", 0.3) == "KeyGNet w=0.3"
+    with pytest.raises(Exception, match="not a KeyGNet family"):
+        parse_keygnet_family("optimize")
+
+
 @pytest.mark.slow
 def test_tiny_comparison_with_anchored_families_and_reuse(tmp_path):
     root = make_dataset(tmp_path / "ds")
@@ -60,8 +76,13 @@ def test_tiny_comparison_with_anchored_families_and_reuse(tmp_path):
     cfg = CompareConfig(weights=(0.3,), optimize_steps=10, optimize_segments=4, optimize_points=32,
                         random_starts=1, random_candidates=8, analysis_segments=4, analysis_points=32,
                         anchored=True, anchor_weights=(0.01,), anchor_segments=6)
-    res = run_comparison(ds, train, test, cfg, tmp_path / "out", progress=False)
-    assert res.anchors == {f"optimize from {h}": h for h in ("FPS-3", "RCVPose", "BBox-min", "Random")}
+    kg = {o: ds.models_info[o].bbox_center + np.array([[30.0, 0, 0], [0, 30, 0], [0, 0, 30]]) for o in (1, 2)}
+    kg = {"keygnet from RCVPose": {0.3: KeypointSet(kg, "keygnet", "radial", 0, str(root))}}
+    res = run_comparison(ds, train, test, cfg, tmp_path / "out", keygnet=kg, progress=False)
+    assert res.anchors == {**{f"optimize from {h}": h for h in ("FPS-3", "RCVPose", "BBox-min", "Random")},
+                           "keygnet from RCVPose": "RCVPose"}
+    assert res.families["keygnet from RCVPose"] == {0.3: "KeyGNet from RCVPose w=0.3"}
+    assert [r["heuristic"] for r in res.domination if r["family"] == "keygnet from RCVPose"] == ["RCVPose"]
     for h in res.heuristics:  # the rule holds: never closer than the start's closest pair
         name = res.families[f"optimize from {h}"][0.01]
         for o in (1, 2):
@@ -70,6 +91,6 @@ def test_tiny_comparison_with_anchored_families_and_reuse(tmp_path):
     assert (tmp_path / "out" / "compare.md").is_file() and (tmp_path / "out" / "tradeoff.png").is_file()
     first = {n: (tmp_path / "out" / "sets" / set_file_name(n)).read_text() for n in res.analysis.names}
     again = run_comparison(ds, train, test, CompareConfig(**{**cfg.to_dict(), "reuse": True}), tmp_path / "out",
-                           progress=False)
+                           keygnet=kg, progress=False)
     assert again.analysis.names == res.analysis.names
     assert all((tmp_path / "out" / "sets" / set_file_name(n)).read_text() == first[n] for n in first)

@@ -238,3 +238,18 @@ def test_vsd_step_cost_counts(tmp_path):
     e = E.vsd_from_distances(dt, dg, de, 15.0, [5.0, 20.0])
     # union 3 px, intersection 1 px (distance 10): tau 5 -> (1 + 2) / 3, tau 20 -> (0 + 2) / 3
     np.testing.assert_allclose(e, [1.0, 2.0 / 3.0])
+
+
+def test_adi_scipy_fallback_gives_the_same_values(ref, monkeypatch):
+    """pykdtree (the default nearest-neighbour index) and scipy's cKDTree (the fallback) give the same ADI."""
+    import keygnet.metrics.errors as errors
+
+    assert errors._PyKDTree is not None  # the dependency is installed: the fast path is the one tested elsewhere
+    rng = np.random.default_rng(5)
+    Re, te, Rg, tg = _random_pairs(rng, 9, noise_deg=25.0)
+    fast = adi(Re, te, Rg, tg, ModelPoints(ref["pts_obj11"]))
+    monkeypatch.setattr(errors, "_PyKDTree", None)
+    slow = adi(Re, te, Rg, tg, ModelPoints(ref["pts_obj11"]), workers=2)
+    np.testing.assert_allclose(fast, slow, rtol=1e-12)
+    want = [loop_adi(Re[i], te[i], Rg[i], tg[i], ref["pts_obj11"]) for i in range(9)]
+    assert _rel(slow, want) < 1e-9

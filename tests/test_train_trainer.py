@@ -122,3 +122,49 @@ def test_config_yaml_round_trip_presets_and_errors(tmp_path):
         config_from_dict({"preset": "gpu"})
     official = config_from_dict({"model": {"norm": "batch", "widths": [32, 64, 128, 256], "transform": False}})
     assert official.model.widths == (32, 64, 128, 256)
+
+
+def test_separation_floors_from_is_the_closest_pair_times_the_margin():
+    from keygnet.train.config import separation_floors_from
+
+    kp = {5: [[0.0, 0, 0], [30, 0, 0], [0, 40, 0]], 7: [[0.0, 0, 0], [0, 0, 12], [9, 0, 0], [50, 50, 50]]}
+    assert separation_floors_from(kp, 1.5) == pytest.approx({5: 45.0, 7: 13.5})
+    with pytest.raises(ConfigError, match="margin"):
+        separation_floors_from(kp, 0.0)
+    with pytest.raises(ConfigError, match="object 3"):
+        separation_floors_from({3: [[1.0, 2, 3]]})
+
+
+def test_separation_floors_reach_the_loss_the_config_and_the_keypoint_file(tiny, tmp_path):
+    root, seg = tiny
+    plain = train(tiny_config(epochs=1), seg, tmp_path / "plain", progress=False)
+    floored_cfg = tiny_config(epochs=1, separation_floors={1: 500.0}, separation_anchor="H")
+    floored = train(floored_cfg, seg, tmp_path / "floored", progress=False)
+    # the same run (same seed, same noise) except for object 1's floor of 500 mm, far beyond any keypoint pair
+    # of a 78 mm object: only the separation term differs, and it is large
+    assert floored.history[0]["val_loss"] > plain.history[0]["val_loss"] + 100
+    kp = load_keypoints(floored.keypoints_path)
+    assert kp.params["separation_anchor"] == "H" and kp.params["separation_floors"] == {"1": 500.0}
+    assert "separation_anchor" not in load_keypoints(plain.keypoints_path).params
+    back = load_config(tmp_path / "floored" / "config.yaml")
+    assert back.separation_floors == {1: 500.0} and back.to_dict() == floored_cfg.to_dict()
+    with pytest.raises(ConfigError, match="-1"):
+        tiny_config(separation_floors={1: -1.0}).validate()
+    with pytest.raises(ConfigError, match=r"objects \[9\]"):
+        train(tiny_config(epochs=1, separation_floors={9: 10.0}), seg, tmp_path / "bad", progress=False)
+
+
+def test_train_cli_keeps_the_separation_of_a_keypoint_file(tmp_path):
+    import numpy as np
+
+    from keygnet.cli import build_parser
+    from keygnet.cli.train import build_config
+    from keygnet.keypoints.io import KeypointSet, save_keypoints
+
+    save_keypoints(tmp_path / "RCVPose.json", KeypointSet({1: np.array([[0.0, 0, 0], [20, 0, 0], [0, 50, 0]])},
+                                                          "bbox", "radial"))
+    args = build_parser().parse_args(["train", "--segments", "s.npz", "--out", "r", "--preset", "cpu",
+                                      "--keep-separation-of", str(tmp_path / "RCVPose.json"),
+                                      "--keep-separation-margin", "1.1"])
+    cfg = build_config(args)
+    assert cfg.separation_floors == pytest.approx({1: 22.0}) and cfg.separation_anchor == "RCVPose"

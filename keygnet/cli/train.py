@@ -65,6 +65,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                        "from the object's segments, or one shared set")
     p.add_argument("--bound", choices=("sphere", "box", "none"), help="keypoint bound (default sphere)")
     p.add_argument("--bound-radius", type=float, help="bound radius in model-box half-diagonals (default 2)")
+    p.add_argument("--keep-separation-of", type=Path, metavar="KP.json",
+                   help="keypoint file (e.g. a heuristic's): every object's learned keypoints are held at least "
+                        "--keep-separation-margin x its closest-pair distance apart (a per-object separation floor)")
+    p.add_argument("--keep-separation-margin", type=float, default=1.02,
+                   help="margin over that closest-pair distance (the floor is a soft penalty; default 1.02)")
+    p.add_argument("--anchor-name", help="name of that keypoint set, for `keygnet compare` (default: its file stem)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_loss_arguments(p)
     p.set_defaults(func=run)
@@ -92,6 +98,13 @@ def build_config(args: argparse.Namespace):
         cfg.optim.lr = args.lr
     apply_loss_arguments(cfg.loss, args)
     cfg.loss.__post_init__()
+    if getattr(args, "keep_separation_of", None):
+        from ..keypoints.io import load_keypoints
+        from ..train.config import separation_floors_from
+
+        kp = load_keypoints(args.keep_separation_of)
+        cfg.separation_floors = separation_floors_from(kp.keypoints, args.keep_separation_margin)
+        cfg.separation_anchor = args.anchor_name or Path(args.keep_separation_of).stem
     return cfg.validate()
 
 

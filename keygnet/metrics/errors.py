@@ -23,6 +23,11 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
+
+try:  # a faster exact KD-tree (C, OpenMP-parallel queries); scipy's serves when it is missing
+    from pykdtree.kdtree import KDTree as _PyKDTree
+except ImportError:  # pragma: no cover - pykdtree is a dependency; kept optional for platforms without its wheels
+    _PyKDTree = None
 from scipy.spatial import QhullError
 
 from ..bop.render import Renderer, projected_bbox
@@ -169,6 +174,21 @@ class ModelPoints:
         """KD-tree of all points in the model frame."""
         return cKDTree(self.pts)
 
+    @functools.cached_property
+    def _fast_tree(self):
+        return _PyKDTree(self.pts) if _PyKDTree is not None else None
+
+    def nearest_distances(self, queries: np.ndarray, workers: int = 1) -> np.ndarray:
+        """Exact distance (mm) from each query (M, 3) mm, model frame, to its nearest model point: (M,).
+
+        pykdtree's KD-tree when installed (its queries run on OMP_NUM_THREADS threads, all cores by default),
+        else scipy's cKDTree with `workers` threads; both exact (float64).
+        """
+        q = np.ascontiguousarray(queries, dtype=np.float64)
+        if self._fast_tree is not None:
+            return self._fast_tree.query(q, k=1)[0]
+        return self.tree.query(q, k=1, workers=workers)[0]
+
 
 def as_model_points(pts: Any) -> ModelPoints:
     """pts as ModelPoints (returned unchanged when it already is one)."""
@@ -233,12 +253,13 @@ def adi(R_est: Any, t_est: Any, R_gt: Any, t_gt: Any, pts: Any, workers: int = 1
         pg = X @ Rg[i].T + tg[i]
         out[i] = cKDTree(pe).query(pg, k=1, workers=workers)[0].mean()
     step = max(1, _CHUNK_ELEMS // (3 * N))
-    Xq = X[mp.tree.indices]  # queries in the tree's order: neighbouring queries share tree paths (the mean is unchanged)
+    # scipy's tree answers queries in its own point order faster (neighbouring queries share tree paths); pykdtree
+    # gains nothing from it. The mean is the same either way.
+    Xq = X if mp._fast_tree is not None else X[mp.tree.indices]
     for s in range(0, len(rigid), step):
         idx = rigid[s:s + step]
         Y = np.matmul(Xq[None], R_rel[idx].transpose(0, 2, 1)) + t_rel[idx, None, :]
-        d, _ = mp.tree.query(Y.reshape(-1, 3), k=1, workers=workers)
-        out[idx] = d.reshape(-1, N).mean(axis=1)
+        out[idx] = mp.nearest_distances(Y.reshape(-1, 3), workers).reshape(-1, N).mean(axis=1)
     return _finish(out, single, R_est)
 
 

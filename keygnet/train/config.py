@@ -14,6 +14,7 @@ Unknown keys are errors (ConfigError naming the key).
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -68,6 +69,11 @@ class TrainConfig:
     readout: str = "model"
     readout_points: int = 0  # 0 = `points`
     preset: str = "paper"
+    # obj_id -> mm: that object's keypoints are held at least this far apart (pairwise, by the loss's separation
+    # floor), e.g. a heuristic's closest-pair distance (`keygnet train --keep-separation-of KP.json`)
+    separation_floors: dict[int, float] = field(default_factory=dict)
+    separation_anchor: str = ""  # the name of the keypoint set the floors come from ("" = none; `keygnet compare`
+    # compares a run with an anchor only with the heuristic of that name)
 
     @property
     def vote_type(self) -> str:
@@ -86,6 +92,17 @@ class TrainConfig:
             raise ConfigError("epochs and batch_size must be >= 1, points >= 8")
         if not 0 <= self.val_fraction < 1:
             raise ConfigError("val_fraction must be in [0, 1)")
+        if not isinstance(self.separation_floors, Mapping):
+            raise ConfigError("separation_floors must map object ids to distances in mm")
+        try:
+            floors = {int(k): float(v) for k, v in self.separation_floors.items()}
+        except (TypeError, ValueError):
+            raise ConfigError(f"separation_floors must map object ids to distances in mm, got "
+                              f"{self.separation_floors!r}") from None
+        bad = {k: v for k, v in floors.items() if not (math.isfinite(v) and v >= 0)}
+        if bad:
+            raise ConfigError(f"separation_floors must be finite and >= 0 mm, got {bad}")
+        self.separation_floors = dict(sorted(floors.items()))
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -95,6 +112,22 @@ class TrainConfig:
         d["schedule"]["alpha"] = list(self.schedule.alpha)
         d["schedule"]["beta"] = list(self.schedule.beta)
         return d
+
+
+def separation_floors_from(keypoints: Mapping[int, Any], margin: float = 1.02) -> dict[int, float]:
+    """{obj_id: margin x the closest-pair distance (mm)} of per-object keypoint sets {obj_id: (K, 3) mm}."""
+    import numpy as np
+
+    if not (math.isfinite(margin) and margin > 0):
+        raise ConfigError(f"the separation margin must be > 0, got {margin}")
+    out = {}
+    for obj_id, kps in keypoints.items():
+        kp = np.asarray(kps, dtype=np.float64).reshape(-1, 3)
+        d = np.linalg.norm(kp[:, None] - kp[None], axis=-1)[np.triu_indices(len(kp), 1)]
+        if not len(d):
+            raise ConfigError(f"object {obj_id}: a separation floor needs at least 2 keypoints")
+        out[int(obj_id)] = float(margin * d.min())
+    return out
 
 
 def preset(name: str) -> TrainConfig:

@@ -112,19 +112,23 @@ class SegmentTensors:
     t: torch.Tensor  # (S, 3) mm
     K: torch.Tensor  # (S, 3, 3)
     half_sizes: torch.Tensor | None = None  # (S, 3) mm: half the model-box size of each segment's object
+    floor: torch.Tensor | None = None  # (S,) mm: separation floor of each segment's object (None: no per-object floor)
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
 
 
-def segment_tensors(seg: SegmentSet, frames: ObjectFrames, units: str, device: torch.device) -> SegmentTensors:
+def segment_tensors(seg: SegmentSet, frames: ObjectFrames, units: str, device: torch.device,
+                    floors: dict[int, float] | None = None) -> SegmentTensors:
+    """The segments as tensors; floors {obj_id: mm} gives each segment its object's separation floor (0 if absent)."""
     rows = frames.index(seg.obj_ids)
     diam = frames.diameters[rows]
     unit = diam / 2.0 if units == "object" else np.full(len(rows), frames.dataset_scale)
     f = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=device)  # noqa: E731
     half = frames.half_sizes[rows] if frames.half_sizes is not None else np.ones((len(rows), 3))
+    floor = f([floors.get(int(o), 0.0) for o in seg.obj_ids]) if floors else None
     return SegmentTensors(f(seg.points), f(seg.colors), torch.as_tensor(rows, device=device), f(unit), f(diam),
-                          f(seg.R_m2c), f(seg.t_m2c), f(seg.K), f(half))
+                          f(seg.R_m2c), f(seg.t_m2c), f(seg.K), f(half), floor)
 
 
 def _generator(*key: int) -> torch.Generator:
@@ -206,7 +210,8 @@ def compute_loss(net: torch.nn.Module, core: KeyGNet, config: TrainConfig, data:
     terms = keygnet_loss(kps, pts, data.unit[ids], data.diameter[ids], lc, alpha, beta,
                          data.R[ids] if needs_pose else None, data.t[ids] if needs_pose else None,
                          data.K[ids] if needs_pose else None, noise_rows.gp_eps.to(pts.device), input_pen,
-                         data.half_sizes[ids] if data.half_sizes is not None else None)
+                         data.half_sizes[ids] if data.half_sizes is not None else None,
+                         data.floor[ids] if data.floor is not None else None)
     return terms, kps
 
 
@@ -320,8 +325,12 @@ def train(config: TrainConfig, segments: str | Path | SegmentSet, out_dir: str |
 
     tr_seg, val_seg = seg.split(config.val_fraction, config.seed) if config.val_fraction > 0 else (seg, seg.subset([]))
     units = config.loss.units
-    tr = segment_tensors(tr_seg, frames, units, dev)
-    va = segment_tensors(val_seg, frames, units, dev) if len(val_seg) else None
+    floors = config.separation_floors
+    unknown = sorted(set(floors) - set(infos))
+    if unknown:
+        raise ConfigError(f"separation_floors name objects {unknown} that models_info.json does not have")
+    tr = segment_tensors(tr_seg, frames, units, dev, floors)
+    va = segment_tensors(val_seg, frames, units, dev, floors) if len(val_seg) else None
 
     core = _build(config, frames, dev)
     net: torch.nn.Module = core
@@ -432,7 +441,11 @@ def train(config: TrainConfig, segments: str | Path | SegmentSet, out_dir: str |
                                     "bound_radius": config.bound_radius, "units": units,
                                     "dispersion_weight": config.loss.dispersion_weight,
                                     "gp_form": config.loss.gp_form, "gp_lambda": config.loss.gp_lambda,
-                                    "metric": config.loss.metric, "readout_info": {str(k): v for k, v in ro.info.items()}})
+                                    "metric": config.loss.metric, "readout_info": {str(k): v for k, v in ro.info.items()},
+                                    **({"separation_anchor": config.separation_anchor} if config.separation_anchor
+                                       else {}),
+                                    **({"separation_floors": {str(k): v for k, v in floors.items()}} if floors
+                                       else {})})
         kp_path = save_keypoints(out / "keypoints.json", kpset)
     if writer is not None:
         writer.close()
@@ -512,7 +525,8 @@ def evaluate(net, core: KeyGNet, config: TrainConfig, data: SegmentTensors, alph
         terms = keygnet_loss(kps, pts, data.unit[ids], data.diameter[ids], lc, alpha, beta,
                              data.R[ids] if needs_pose else None, data.t[ids] if needs_pose else None,
                              data.K[ids] if needs_pose else None, noise.gp_eps.to(pts.device), None,
-                             data.half_sizes[ids] if data.half_sizes is not None else None)
+                             data.half_sizes[ids] if data.half_sizes is not None else None,
+                             data.floor[ids] if data.floor is not None else None)
         _accumulate(sums, terms, kps, data.diameter[ids], exclude_penalty=True)
     return StepSums.from_tensor(_all_reduce_sum(sums.as_tensor().to(data.points.device), d).cpu())
 
