@@ -22,13 +22,12 @@ import sys
 from typing import Any, Callable, Sequence
 
 import numpy as np
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 try:  # a faster exact KD-tree (C, OpenMP-parallel queries); scipy's serves when it is missing
     from pykdtree.kdtree import KDTree as _PyKDTree
 except ImportError:  # pragma: no cover - pykdtree is a dependency; kept optional for platforms without its wheels
     _PyKDTree = None
-from scipy.spatial import QhullError
 
 from ..bop.render import Renderer, projected_bbox
 from .symmetry import stack_symmetries
@@ -175,8 +174,15 @@ class ModelPoints:
         return cKDTree(self.pts)
 
     @functools.cached_property
-    def _fast_tree(self):
-        return _PyKDTree(self.pts) if _PyKDTree is not None else None
+    def nn_index(self):
+        """The nearest-neighbour index of nearest_distances: pykdtree's KD-tree when installed, else `tree`."""
+        return _PyKDTree(self.pts) if _PyKDTree is not None else self.tree
+
+    @functools.cached_property
+    def query_points(self) -> np.ndarray:
+        """All points (N, 3) mm in the order nn_index answers fastest: scipy's tree order (neighbouring queries
+        share tree paths); pykdtree gains nothing from an order, so there the points as given."""
+        return self.pts if _PyKDTree is not None else self.pts[self.tree.indices]
 
     def nearest_distances(self, queries: np.ndarray, workers: int = 1) -> np.ndarray:
         """Exact distance (mm) from each query (M, 3) mm, model frame, to its nearest model point: (M,).
@@ -185,9 +191,9 @@ class ModelPoints:
         else scipy's cKDTree with `workers` threads; both exact (float64).
         """
         q = np.ascontiguousarray(queries, dtype=np.float64)
-        if self._fast_tree is not None:
-            return self._fast_tree.query(q, k=1)[0]
-        return self.tree.query(q, k=1, workers=workers)[0]
+        if isinstance(self.nn_index, cKDTree):
+            return self.nn_index.query(q, k=1, workers=workers)[0]
+        return self.nn_index.query(q, k=1)[0]
 
 
 def as_model_points(pts: Any) -> ModelPoints:
@@ -253,9 +259,7 @@ def adi(R_est: Any, t_est: Any, R_gt: Any, t_gt: Any, pts: Any, workers: int = 1
         pg = X @ Rg[i].T + tg[i]
         out[i] = cKDTree(pe).query(pg, k=1, workers=workers)[0].mean()
     step = max(1, _CHUNK_ELEMS // (3 * N))
-    # scipy's tree answers queries in its own point order faster (neighbouring queries share tree paths); pykdtree
-    # gains nothing from it. The mean is the same either way.
-    Xq = X if mp._fast_tree is not None else X[mp.tree.indices]
+    Xq = mp.query_points  # the order only changes the speed: the mean over the points is the same
     for s in range(0, len(rigid), step):
         idx = rigid[s:s + step]
         Y = np.matmul(Xq[None], R_rel[idx].transpose(0, 2, 1)) + t_rel[idx, None, :]

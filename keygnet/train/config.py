@@ -118,15 +118,16 @@ def separation_floors_from(keypoints: Mapping[int, Any], margin: float = 1.02) -
     """{obj_id: margin x the closest-pair distance (mm)} of per-object keypoint sets {obj_id: (K, 3) mm}."""
     import numpy as np
 
+    from ..optimize import min_pair_distance
+
     if not (math.isfinite(margin) and margin > 0):
         raise ConfigError(f"the separation margin must be > 0, got {margin}")
     out = {}
     for obj_id, kps in keypoints.items():
         kp = np.asarray(kps, dtype=np.float64).reshape(-1, 3)
-        d = np.linalg.norm(kp[:, None] - kp[None], axis=-1)[np.triu_indices(len(kp), 1)]
-        if not len(d):
+        if len(kp) < 2:
             raise ConfigError(f"object {obj_id}: a separation floor needs at least 2 keypoints")
-        out[int(obj_id)] = float(margin * d.min())
+        out[int(obj_id)] = float(margin * min_pair_distance(kp))
     return out
 
 

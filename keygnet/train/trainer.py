@@ -518,15 +518,7 @@ def evaluate(net, core: KeyGNet, config: TrainConfig, data: SegmentTensors, alph
         ids = torch.arange(s, min(s + batch, n), device=data.points.device)
         noise = batch_noise(config.seed, -1, s, len(ids), data.points.shape[1], config.points, core.dropout_width,
                             config.num_keypoints)
-        lc = config.loss
-        pts, cols = _take(data, ids, noise.point_index)
-        kps = core(pts, cols if config.model.use_color else None, data.rows[ids])
-        needs_pose = lc.vote_type == "vector"
-        terms = keygnet_loss(kps, pts, data.unit[ids], data.diameter[ids], lc, alpha, beta,
-                             data.R[ids] if needs_pose else None, data.t[ids] if needs_pose else None,
-                             data.K[ids] if needs_pose else None, noise.gp_eps.to(pts.device), None,
-                             data.half_sizes[ids] if data.half_sizes is not None else None,
-                             data.floor[ids] if data.floor is not None else None)
+        terms, kps = compute_loss(core, core, config, data, ids, noise, alpha, beta, train=False)
         _accumulate(sums, terms, kps, data.diameter[ids], exclude_penalty=True)
     return StepSums.from_tensor(_all_reduce_sum(sums.as_tensor().to(data.points.device), d).cpu())
 
