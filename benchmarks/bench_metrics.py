@@ -149,7 +149,7 @@ def main() -> int:
     n_loop = {"slow": 3 if args.quick else 12, "fast": 10 if args.quick else 60, "vsd": 3 if args.quick else 20}
     n_ours = {"slow": 30 if args.quick else 400, "fast": 30 if args.quick else 200, "vsd": 6 if args.quick else 40}
     mp = ModelPoints(pts)
-    _ = mp.nn_index, mp.query_points, mp.hull_features, mp.hull_subset(32), mp.hull_subset(64)  # built once per model, as in an evaluation
+    _ = mp.nn_index, mp.query_points, mp.delaunay, mp.walk_queries, mp.hull_features, mp.hull_subset(32), mp.hull_subset(64)  # built once per model, as in an evaluation
     renderer.caster(obj_id)._get_scene()
     cases = [
         ("MSSD, 315 symmetries", "slow", lambda a: loop_mssd(*a, pts, cont), lambda a: mssd(*a, mp, cont)),

@@ -7,8 +7,9 @@ no autograd). Model points are (N, 3) mm in the model frame, or a `ModelPoints` 
 Exact rewrites, not approximations:
 - ADD: mean_i |(R_e - R_g) p_i + (t_e - t_g)|.
 - ADI / ADD-S: the nearest-neighbour distance is rigid-invariant, so the GT-posed points are moved into the
-  estimate's model frame and queried against one KD-tree of the model points built once per model (for an
-  orthonormal R_e, see _ORTHO_TOL; other estimates take BOP's per-pose tree).
+  estimate's model frame and searched among the model points prepared once per model: exact greedy walks on their
+  Delaunay graph (`nn_walk`, numba), else one KD-tree (for an orthonormal R_e, see _ORTHO_TOL; other estimates take
+  BOP's per-pose tree).
 - MSSD: |A p + b| is convex in p, so its maximum over the points is reached on their convex hull; the squared
   distance is a quadratic form in p, evaluated for all (pose, symmetry) pairs by one matrix product.
 - MSSD / MSPD: the minimum over symmetries prunes, exactly, every symmetry whose maximum over a subset of the
@@ -30,6 +31,7 @@ except ImportError:  # pragma: no cover - pykdtree is a dependency; kept optiona
     _PyKDTree = None
 
 from ..bop.render import Renderer, projected_bbox
+from . import nn_walk
 from .symmetry import stack_symmetries
 
 #: VSD misalignment tolerances (fractions of the diameter) and BOP 19 correctness thresholds.
@@ -43,6 +45,9 @@ _CACHE_ELEMS = 1 << 15  # float64 elements per cache-resident block (256 KiB)
 # max |R_e^T R_e - I| under which ADI takes the rigid rewrite: the singular values of R_e then lie within
 # 1 +- 1.5 * 1e-7, and so does the ratio of every nearest-neighbour distance (and the mean) to BOP's
 _ORTHO_TOL = 1e-7
+# ADI builds the Delaunay graph of a model (about 0.2 s for 8k points, once per ModelPoints) for at least this many
+# poses at once; fewer poses take the KD-tree unless the graph is already built
+_WALK_MIN_POSES = 16
 
 
 # ---------------------------------------------------------------------------------------------- array plumbing
@@ -184,6 +189,16 @@ class ModelPoints:
         share tree paths); pykdtree gains nothing from an order, so there the points as given."""
         return self.pts if _PyKDTree is not None else self.pts[self.tree.indices]
 
+    @functools.cached_property
+    def delaunay(self) -> nn_walk.DelaunayGraph | None:
+        """Delaunay graph of the distinct points for exact nearest-neighbour walks (None: degenerate points)."""
+        return nn_walk.delaunay_graph(self.pts)
+
+    @functools.cached_property
+    def walk_queries(self) -> np.ndarray:
+        """All points (N, 3) mm in a spatially coherent order, so that each walk starts next to its end."""
+        return nn_walk.coherent_order(self.pts)
+
     def nearest_distances(self, queries: np.ndarray, workers: int = 1) -> np.ndarray:
         """Exact distance (mm) from each query (M, 3) mm, model frame, to its nearest model point: (M,).
 
@@ -258,6 +273,9 @@ def adi(R_est: Any, t_est: Any, R_gt: Any, t_gt: Any, pts: Any, workers: int = 1
         pe = X @ Re[i].T + te[i]
         pg = X @ Rg[i].T + tg[i]
         out[i] = cKDTree(pe).query(pg, k=1, workers=workers)[0].mean()
+    if len(rigid) and _use_walk(mp, len(rigid)):
+        out[rigid] = nn_walk.mean_nn_distance(mp.delaunay, mp.walk_queries, R_rel[rigid], t_rel[rigid])
+        return _finish(out, single, R_est)
     step = max(1, _CHUNK_ELEMS // (3 * N))
     Xq = mp.query_points  # the order only changes the speed: the mean over the points is the same
     for s in range(0, len(rigid), step):
@@ -268,6 +286,15 @@ def adi(R_est: Any, t_est: Any, R_gt: Any, t_gt: Any, pts: Any, workers: int = 1
 
 
 add_s = adi
+
+
+def _use_walk(mp: ModelPoints, n_poses: int) -> bool:
+    """Whether ADI takes the Delaunay walk (numba installed, graph built or worth building, points not degenerate)."""
+    if not nn_walk.available():
+        return False
+    if "delaunay" not in mp.__dict__ and n_poses < _WALK_MIN_POSES:
+        return False
+    return mp.delaunay is not None
 
 
 def add_or_adi(R_est: Any, t_est: Any, R_gt: Any, t_gt: Any, pts: Any, symmetric: bool) -> Any:
