@@ -9,16 +9,53 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from . import jit
+
 _EPS = 1e-10
+_prange = range  # numba.prange in the compiled kernels (keygnet.jit.compile_kernel)
 
 
 def _argsort_f32(a: np.ndarray) -> np.ndarray:
     """argsort along the last axis of a float32 array via one uint64 sort of (order-preserving bits, index) keys
-    (numpy's vectorised integer sort is much faster than torch's CPU sort; ties keep index order)."""
-    u = np.ascontiguousarray(a).view(np.uint32).astype(np.uint64)
+    (numpy's vectorised integer sort is much faster than torch's CPU sort; ties keep index order). The keys are built
+    and decoded by numba when installed (one pass each instead of several numpy temporaries)."""
+    a = np.ascontiguousarray(a)
+    if a.shape[-1] >= 1 << 32:  # pragma: no cover - the index must fit the low 32 bits
+        return np.argsort(a, axis=-1, kind="stable")
+    if jit.available():
+        flat = a.reshape(-1, a.shape[-1])
+        keys = np.sort(jit.compile_kernel(_order_keys)(flat), axis=-1)
+        return jit.compile_kernel(_key_index)(keys).reshape(a.shape)
+    u = a.view(np.uint32).astype(np.uint64)
     key = np.where(u >> np.uint64(31), ~u & np.uint64(0xFFFFFFFF), u | np.uint64(0x80000000))
     key = (key << np.uint64(32)) | np.arange(a.shape[-1], dtype=np.uint64)
     return (np.sort(key, axis=-1) & np.uint64(0xFFFFFFFF)).astype(np.int64)
+
+
+def _order_keys(a):  # pragma: no cover - compiled by numba (jit.compile_kernel)
+    """uint64 keys (R, N) of float32 rows a (R, N): float bits mapped to unsigned order, << 32, | column index."""
+    r, n = a.shape
+    out = np.empty((r, n), np.uint64)
+    bits = a.view(np.uint32)
+    for i in _prange(r):
+        for m in range(n):
+            u = np.uint64(bits[i, m])
+            if u >> np.uint64(31):
+                u = ~u & np.uint64(0xFFFFFFFF)
+            else:
+                u = u | np.uint64(0x80000000)
+            out[i, m] = (u << np.uint64(32)) | np.uint64(m)
+    return out
+
+
+def _key_index(keys):  # pragma: no cover - compiled by numba (jit.compile_kernel)
+    """The column indices (R, N) int64 in the low 32 bits of keys (R, N)."""
+    r, n = keys.shape
+    out = np.empty((r, n), np.int64)
+    for i in _prange(r):
+        for m in range(n):
+            out[i, m] = np.int64(keys[i, m] & np.uint64(0xFFFFFFFF))
+    return out
 
 
 def sort_samples(x: torch.Tensor) -> torch.Tensor:
@@ -66,6 +103,109 @@ def pairwise_w1(x: torch.Tensor) -> torch.Tensor:
     """Exact W1 between every pair of rows: x (..., K, N) -> (..., K, K), zero diagonal, symmetric."""
     s = sort_samples(x)
     return (s.unsqueeze(-2) - s.unsqueeze(-3)).abs().mean(-1)
+
+
+def mean_pair_w1(x: torch.Tensor, return_sorted: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """Mean exact W1 over the K(K-1)/2 pairs of rows, equal sample counts: x (..., K, N) -> (...), units of x.
+
+    The same value and gradient as pairwise_w1 then the mean over pairs; on the CPU computed by numba with the
+    gradient in closed form (d/dx of the mean of |s_i - s_j| over the sorted rows s is the sum over the other rows of
+    sign(s_k - s_j) / (N P), carried back through the sorting permutation), several times faster than autograd.
+    return_sorted: also return the rows sorted (..., K, N), detached, for callers that need them too.
+    """
+    k = x.shape[-2]
+    if k < 2:
+        raise ValueError(f"need K >= 2 rows to pair, got {k}")
+    if x.device.type != "cpu" or x.dtype not in (torch.float32, torch.float64) or x.shape[-1] < 2:
+        s = torch.sort(x, dim=-1).values
+        i, j = torch.triu_indices(k, k, offset=1, device=x.device)
+        value = (s[..., i, :] - s[..., j, :]).abs().mean(-1).mean(-1)
+        return (value, s.detach()) if return_sorted else value
+    value, s = _MeanPairW1.apply(x)
+    return (value, s) if return_sorted else value
+
+
+class _MeanPairW1(torch.autograd.Function):
+    """mean_pair_w1 on the CPU: numpy sort, then value and gradient in one numba pass (_pair_w1_sums)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # type: ignore[override]
+        a = np.ascontiguousarray(x.detach().numpy())
+        lead, (k, n) = a.shape[:-2], a.shape[-2:]
+        a3 = a.reshape(-1, k, n)
+        idx = _argsort_f32(a3) if a.dtype == np.float32 else np.argsort(a3, axis=-1, kind="stable")
+        if jit.available():
+            total, signs, srt = jit.compile_kernel(_pair_w1_sums)(a3, idx)
+        else:  # pragma: no cover - numba is a dependency
+            total, signs, srt = _pair_w1_sums_numpy(a3, idx)
+        npairs = k * (k - 1) // 2
+        ctx.save_for_backward(torch.from_numpy(signs), torch.from_numpy(idx))
+        ctx.shape, ctx.scale = a.shape, 1.0 / (n * npairs)
+        sorted_rows = torch.from_numpy(srt.reshape(a.shape))
+        ctx.mark_non_differentiable(sorted_rows)
+        return torch.from_numpy((total / (n * npairs)).astype(a.dtype).reshape(lead)), sorted_rows
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor, _grad_sorted: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        signs, idx = (t.numpy() for t in ctx.saved_tensors)
+        g = np.ascontiguousarray(grad.numpy(), dtype=signs.dtype).reshape(-1, 1, 1) * ctx.scale
+        if jit.available():
+            out = jit.compile_kernel(_unsort_scaled)(signs, idx, g.reshape(-1))
+        else:  # pragma: no cover - numba is a dependency
+            out = np.empty_like(signs)
+            np.put_along_axis(out, idx, signs * g, axis=-1)
+        return torch.from_numpy(out.reshape(ctx.shape))  # back through the sorting permutation
+
+
+def _pair_w1_sums(a, idx):  # pragma: no cover - compiled by numba (jit.compile_kernel)
+    """For rows a (B, K, N) sorted by idx, s = a sorted: the sum over pairs i < j and ranks m of |s_i[m] - s_j[m]|
+    (B,) float64, for each row k and rank m the sum over j != k of sign(s_k[m] - s_j[m]) (B, K, N), and s."""
+    b, k, n = a.shape
+    total = np.zeros(b)
+    signs = np.zeros(a.shape, a.dtype)
+    srt = np.empty(a.shape, a.dtype)
+    for bb in _prange(b):
+        v = np.empty(k, np.float64)
+        sg = np.empty(k, np.float64)
+        acc = 0.0
+        for m in range(n):
+            for r in range(k):
+                x = a[bb, r, idx[bb, r, m]]
+                srt[bb, r, m] = x
+                v[r] = x
+                sg[r] = 0.0
+            for r in range(k):
+                for q in range(r + 1, k):
+                    d = v[r] - v[q]
+                    acc += abs(d)
+                    e = np.sign(d)
+                    sg[r] += e
+                    sg[q] -= e
+            for r in range(k):
+                signs[bb, r, m] = sg[r]
+        total[bb] = acc
+    return total, signs, srt
+
+
+def _unsort_scaled(v, idx, g):  # pragma: no cover - compiled by numba (jit.compile_kernel)
+    """out[b, k, idx[b, k, m]] = v[b, k, m] * g[b]: values in sorted order (B, K, N) back to the original order."""
+    b, k, n = v.shape
+    out = np.empty_like(v)
+    for bb in _prange(b):
+        for r in range(k):
+            for m in range(n):
+                out[bb, r, idx[bb, r, m]] = v[bb, r, m] * g[bb]
+    return out
+
+
+def _pair_w1_sums_numpy(a: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """_pair_w1_sums without numba (the same sums)."""
+    srt = np.take_along_axis(a, idx, axis=-1)
+    s = srt.astype(np.float64)
+    d = s[:, :, None, :] - s[:, None, :, :]  # (B, K, K, N)
+    iu = np.triu_indices(a.shape[1], 1)
+    total = np.abs(d[:, iu[0], iu[1]]).sum((-2, -1))
+    return total, np.sign(d).sum(2).astype(a.dtype), srt
 
 
 def random_directions(num: int, dim: int, generator: torch.Generator | None = None,

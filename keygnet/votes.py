@@ -20,7 +20,11 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 import torch
+from torch.autograd.function import once_differentiable
+
+from . import jit
 
 VoteType = Literal["radial", "offset", "vector", "vector3d"]
 VOTE_TYPES: tuple[str, ...] = ("radial", "offset", "vector", "vector3d")
@@ -37,11 +41,80 @@ def _batched_keypoints(keypoints: torch.Tensor, points: torch.Tensor) -> torch.T
 def radial_votes(points: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
     """Radial votes (RCVPose): distances (B, K, N) mm from each point to each keypoint."""
     kp = _batched_keypoints(keypoints, points)
+    if (points.device.type == "cpu" and kp.device.type == "cpu" and points.dtype == kp.dtype
+            and points.dtype in (torch.float32, torch.float64) and jit.available()):
+        return _RadialVotes.apply(points, kp)  # one numba pass each way instead of ~10 autograd ops
     sq = None
     for c in range(3):  # per coordinate: no (B, K, N, 3) temporary (3x faster than summing a last axis of 3)
         d = kp[:, :, c, None] - points[:, None, :, c]
         sq = d * d if sq is None else sq + d * d
     return torch.sqrt(sq + _EPS)
+
+
+class _RadialVotes(torch.autograd.Function):
+    """radial_votes on the CPU: numba forward and backward (the same values; differentiable once)."""
+
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, kp: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        p, k = points.detach().contiguous(), kp.detach().contiguous()
+        d = torch.from_numpy(jit.compile_kernel(_radial_forward)(p.numpy(), k.numpy(), _EPS))
+        ctx.save_for_backward(p, k, d)
+        return d
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:  # type: ignore[override]
+        p, k, d = ctx.saved_tensors
+        g = grad.contiguous().to(d.dtype).numpy()
+        gp, gk = jit.compile_kernel(_radial_backward)(p.numpy(), k.numpy(), d.numpy(), g)
+        return (torch.from_numpy(gp) if ctx.needs_input_grad[0] else None,
+                torch.from_numpy(gk) if ctx.needs_input_grad[1] else None)
+
+
+_prange = range  # numba.prange in the compiled kernels (keygnet.jit.compile_kernel)
+
+
+def _radial_forward(p, k, eps):  # pragma: no cover - compiled by numba (jit.compile_kernel)
+    """sqrt(sum_c (k - p)_c^2 + eps) (B, K, N), the coordinates summed in the order the torch path uses."""
+    b, n = p.shape[0], p.shape[1]
+    nk = k.shape[1]
+    out = np.empty((b, nk, n), p.dtype)
+    for r in _prange(b * nk):
+        bb, kk = r // nk, r % nk
+        k0, k1, k2 = k[bb, kk, 0], k[bb, kk, 1], k[bb, kk, 2]
+        for m in range(n):
+            d0 = k0 - p[bb, m, 0]
+            d1 = k1 - p[bb, m, 1]
+            d2 = k2 - p[bb, m, 2]
+            out[bb, kk, m] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + eps)
+    return out
+
+
+def _radial_backward(p, k, d, g):  # pragma: no cover - compiled by numba (jit.compile_kernel)
+    """Gradients of sum(g * d) for d = radial_forward(p, k): (B, N, 3) for p and (B, K, 3) for k."""
+    b, n = p.shape[0], p.shape[1]
+    nk = k.shape[1]
+    gp = np.zeros(p.shape, p.dtype)
+    gk = np.zeros(k.shape, k.dtype)
+    for bb in _prange(b):
+        for kk in range(nk):
+            k0, k1, k2 = k[bb, kk, 0], k[bb, kk, 1], k[bb, kk, 2]
+            a0 = a1 = a2 = 0.0
+            for m in range(n):
+                w = g[bb, kk, m] / d[bb, kk, m]
+                e0 = w * (k0 - p[bb, m, 0])
+                e1 = w * (k1 - p[bb, m, 1])
+                e2 = w * (k2 - p[bb, m, 2])
+                a0 += e0
+                a1 += e1
+                a2 += e2
+                gp[bb, m, 0] -= e0
+                gp[bb, m, 1] -= e1
+                gp[bb, m, 2] -= e2
+            gk[bb, kk, 0] = a0
+            gk[bb, kk, 1] = a1
+            gk[bb, kk, 2] = a2
+    return gp, gk
 
 
 def offset_votes(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor | None = None) -> torch.Tensor:

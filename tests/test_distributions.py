@@ -175,3 +175,56 @@ def test_sort_samples_matches_torch_sort_values_and_gradients(dtype):
     with torch.no_grad():
         assert torch.equal(sort_samples(x1), s2)
     assert torch.equal(sort_samples(x1[..., ::2].detach()), torch.sort(x1[..., ::2].detach(), -1).values)
+
+
+def _mean_pair_w1_torch(x):
+    s = torch.sort(x, dim=-1).values
+    k = x.shape[-2]
+    i, j = torch.triu_indices(k, k, offset=1)
+    return (s[..., i, :] - s[..., j, :]).abs().mean(-1).mean(-1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("shape", [(4, 3, 129), (2, 3, 8, 64)])
+def test_mean_pair_w1_cpu_kernel_matches_autograd_values_and_gradients(dtype, shape):
+    from keygnet.distributions import mean_pair_w1
+
+    base = RNG.normal(scale=5, size=shape)
+    base[..., 0, :7] = 1.5  # ties inside a row
+    base[..., 1, :3] = base[..., 0, :3]  # ties across rows (sign 0)
+    x1 = torch.tensor(base, dtype=dtype, requires_grad=True)
+    x2 = torch.tensor(base, dtype=dtype, requires_grad=True)
+    v1, srt = mean_pair_w1(x1, return_sorted=True)
+    v2 = _mean_pair_w1_torch(x2)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(v1, v2, rtol=tol, atol=tol)
+    assert torch.equal(srt, torch.sort(x2.detach(), -1).values) and not srt.requires_grad
+    w = torch.tensor(RNG.normal(size=shape[:-2]), dtype=dtype)
+    (v1 * w).sum().backward()
+    (v2 * w).sum().backward()
+    # away from ties the gradient is unique; tied samples may split theirs differently, their sum is the same
+    untied = np.ones(shape, bool)
+    untied[..., 0, :7] = False
+    untied[..., 1, :3] = False
+    np.testing.assert_allclose(x1.grad.numpy()[untied], x2.grad.numpy()[untied], rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(x1.grad.sum(-1).numpy(), x2.grad.sum(-1).numpy(), rtol=1e-4, atol=1e-7)
+
+
+def test_mean_pair_w1_without_numba_gives_the_same(monkeypatch):
+    from keygnet import jit
+    from keygnet.distributions import _argsort_f32, mean_pair_w1
+
+    x = torch.tensor(RNG.normal(size=(3, 5, 77)), dtype=torch.float32, requires_grad=True)
+    v1 = mean_pair_w1(x)
+    g1, = torch.autograd.grad(v1.sum(), x)
+    a = x.detach().numpy().copy()
+    a[0, 0, :9] = -2.0
+    idx1 = _argsort_f32(a)
+    monkeypatch.setattr(jit, "available", lambda: False)
+    v2 = mean_pair_w1(x)
+    g2, = torch.autograd.grad(v2.sum(), x)
+    torch.testing.assert_close(v1, v2, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(g1, g2, rtol=0, atol=1e-9)
+    assert np.array_equal(idx1, _argsort_f32(a)) and np.array_equal(idx1, np.argsort(a, axis=-1, kind="stable"))
+    with pytest.raises(ValueError, match="K >= 2"):
+        mean_pair_w1(x[:, :1])

@@ -237,3 +237,27 @@ def test_flat_fraction_cpu_path_equals_batched_searchsorted(dtype):
     # the same counts; only the order of the averaging differs (a few ulps)
     torch.testing.assert_close(got, ref, rtol=0, atol=1e-12 if dtype == torch.float64 else 1e-6)
     assert got[0] >= 1.0 / len(i) - 1e-6  # the identical pair contributes a fraction of 1
+
+
+@pytest.mark.parametrize("vote_type", ["radial", "vector"])
+def test_loss_cpu_kernels_and_the_fallback_agree(vote_type, monkeypatch):
+    """The numba paths (W1 with its closed-form gradient, radial votes, the penalty's merge) against torch/numpy."""
+    from keygnet import jit
+
+    pts, kps, unit, R, t, K, eps = random_case(vote_type, b=2, k=4, n=40, seed=4)
+    pts, kps, eps = pts.float(), kps.detach().float().requires_grad_(True), eps.float()
+    unit, R, t, K = unit.float(), R.float(), t.float(), K.float()
+    cfg = LossConfig(vote_type=vote_type, dispersion_frame="euclidean")
+    pose = (R, t, K) if vote_type == "vector" else (None, None, None)
+
+    def run():
+        terms = keygnet_loss(kps, pts, unit, 2 * unit, cfg, 0.7, 0.3, *pose, gp_eps=eps)
+        grad, = torch.autograd.grad(terms.total, kps)
+        return terms, grad
+
+    fast, g_fast = run()
+    monkeypatch.setattr(jit, "available", lambda: False)
+    slow, g_slow = run()
+    torch.testing.assert_close(fast.vote, slow.vote, rtol=1e-5, atol=1e-6)
+    assert torch.equal(fast.penalty, slow.penalty)  # the same counts
+    torch.testing.assert_close(g_fast, g_slow, rtol=1e-4, atol=1e-6)

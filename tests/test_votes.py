@@ -119,3 +119,27 @@ def test_radial_votes_gradient_matches_finite_differences():
             d[i, c] = eps
             num[i, c] = (f(tt(KPS[:2] + d)).item() - f(tt(KPS[:2] - d)).item()) / (2 * eps)
     np.testing.assert_allclose(kp.grad.numpy(), num, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_radial_votes_cpu_kernel_matches_the_torch_path(dtype, monkeypatch):
+    from keygnet import jit
+
+    pts = tt(PTS, dtype=dtype, requires_grad=True)
+    kps = tt(KPS, dtype=dtype, requires_grad=True)  # shared keypoints, expanded over the batch
+    w = tt(RNG.normal(size=(B, KP, N)), dtype=dtype)
+    fast = radial_votes(pts, kps)
+    gp1, gk1 = torch.autograd.grad((fast * w).sum(), (pts, kps))
+    monkeypatch.setattr(jit, "available", lambda: False)
+    ref = radial_votes(pts, kps)
+    gp2, gk2 = torch.autograd.grad((ref * w).sum(), (pts, kps))
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(fast, ref, rtol=tol, atol=tol)
+    torch.testing.assert_close(gp1, gp2, rtol=tol, atol=tol)
+    torch.testing.assert_close(gk1, gk2, rtol=tol, atol=tol)
+
+
+def test_radial_votes_cpu_kernel_passes_gradcheck():
+    pts = tt(PTS[:2, :6], requires_grad=True)
+    kps = tt(RNG.normal(scale=60, size=(2, 3, 3)), requires_grad=True)
+    assert torch.autograd.gradcheck(radial_votes, (pts, kps))

@@ -9,13 +9,12 @@ Used by `keygnet.metrics.adi` (ADD-S); see docs/metrics.md, "Speed".
 
 from __future__ import annotations
 
-import functools
-import importlib.util
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from scipy.spatial import Delaunay, QhullError, cKDTree
+
+from .. import jit
 
 #: most points left out of the triangulation (Qhull's "coplanar" points) that every query checks one by one
 MAX_LEFT_OUT = 64
@@ -32,8 +31,8 @@ class DelaunayGraph:
 
 
 def available() -> bool:
-    """Whether numba is installed (without it `adi` uses a KD-tree); numba itself is imported on first use."""
-    return importlib.util.find_spec("numba") is not None
+    """Whether numba is installed (without it `adi` uses a KD-tree)."""
+    return jit.available()
 
 
 def delaunay_graph(pts: np.ndarray) -> DelaunayGraph | None:
@@ -62,25 +61,14 @@ def coherent_order(pts: np.ndarray) -> np.ndarray:
 def mean_nn_distance(graph: DelaunayGraph, queries: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """For each rigid motion p: mean over the queries q (N, 3) mm of the distance from R_p q + t_p to the nearest
     graph point, mm: R (P, 3, 3), t (P, 3) -> (P,). Exact (float64); queries in coherent_order walk fastest."""
-    return _kernel()(np.ascontiguousarray(queries, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
-                      np.ascontiguousarray(t, dtype=np.float64), graph.points, graph.indptr, graph.indices,
-                      graph.left_out)
+    q, R, t = (np.ascontiguousarray(a, dtype=np.float64) for a in (queries, R, t))
+    return jit.compile_kernel(_walk_mean)(q, R, t, graph.points, graph.indptr, graph.indices, graph.left_out)
 
 
-@functools.cache
-def _kernel() -> Callable[..., np.ndarray]:
-    """The walk compiled by numba (cached on disk beside this file; a few seconds the first time)."""
-    global _prange
-    import numba
-
-    _prange = numba.prange
-    return numba.njit(cache=True, parallel=True, nogil=True)(_walk_mean)
+_prange = range  # numba.prange once compiled (keygnet.jit.compile_kernel)
 
 
-_prange = range  # numba.prange once _kernel() has run
-
-
-def _walk_mean(Q, R, t, X, indptr, indices, left_out):  # pragma: no cover - compiled by numba in _kernel
+def _walk_mean(Q, R, t, X, indptr, indices, left_out):  # pragma: no cover - compiled by numba (jit.compile_kernel)
     P, N = R.shape[0], Q.shape[0]
     out = np.empty(P)
     for p in _prange(P):

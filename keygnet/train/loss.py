@@ -17,7 +17,7 @@
     the pair): (|f'(v^)| - 1)^2 is 1 where the two CDFs coincide (flat critic) and 0 elsewhere, so P = lambda x the
     fraction of interpolated votes at which the two vote CDFs are equal. It is piecewise constant in the votes:
     it enters the loss value, never its gradient -- the exact W1 is 1-Lipschitz by construction, and in WGAN-GP the
-    penalty constrains the critic, never the generator. Its cost is one searchsorted per pair.
+    penalty constrains the critic, never the generator. Its cost is a sort and a merge per pair (numba on the CPU).
   * "input" (the official code's): lambda * mean over points of (||d(sum of the network's outputs)/d input_point|| - 1)^2,
     the gradient of the network with respect to its input xyz+rgb, by double backward (see input_gradient_penalty).
     This one has a gradient (it regularises the network's input sensitivity) and costs a second forward and a
@@ -39,7 +39,8 @@ from functools import lru_cache
 import numpy as np
 import torch
 
-from ..distributions import METRICS, mean_offdiagonal, pairwise_distance, sort_samples, w1_sorted
+from .. import jit
+from ..distributions import METRICS, mean_offdiagonal, mean_pair_w1, pairwise_distance
 from ..votes import VOTE_TYPES, vote_statistic
 
 GP_FORMS: tuple[str, ...] = ("votes", "input", "none")
@@ -122,11 +123,15 @@ def scaled_statistic(vote_type: str, points: torch.Tensor, keypoints: torch.Tens
 def pairwise_vote_distance(stat: torch.Tensor, metric: str = "w1", bins: int = 32,
                            bandwidth: float = 1.0) -> torch.Tensor:
     """Mean over keypoint pairs of the distance between vote distributions: stat (B, K, N) -> (B,)."""
+    return _vote_distance_and_sorted(stat, metric, bins, bandwidth)[0]
+
+
+def _vote_distance_and_sorted(stat: torch.Tensor, metric: str, bins: int,
+                              bandwidth: float) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """pairwise_vote_distance and, for W1, the sorted statistic (detached) that the "votes" penalty reuses."""
     if metric == "w1":
-        s = sort_samples(stat)  # numpy on the CPU (several x faster than torch.sort here), same values and gradient
-        i, j = pair_indices(stat.shape[1], stat.device)
-        return w1_sorted(s[:, i], s[:, j]).mean(-1)
-    return mean_offdiagonal(pairwise_distance(stat, metric, bins, bandwidth))
+        return mean_pair_w1(stat, return_sorted=True)  # numba with a closed-form gradient on the CPU, torch elsewhere
+    return mean_offdiagonal(pairwise_distance(stat, metric, bins, bandwidth)), None
 
 
 def dispersion(keypoints: torch.Tensor, unit: torch.Tensor, gamma: float = 0.5) -> torch.Tensor:
@@ -166,15 +171,22 @@ def separation_penalty(keypoints: torch.Tensor, diameter: torch.Tensor, min_sepa
 
 @torch.no_grad()
 def critic_flat_fraction(stat: torch.Tensor, eps: torch.Tensor | None = None,
-                         generator: torch.Generator | None = None) -> torch.Tensor:
+                         generator: torch.Generator | None = None,
+                         sorted_stat: torch.Tensor | None = None) -> torch.Tensor:
     """Mean over pairs of the fraction of interpolated votes where the two vote CDFs coincide: (B, K, N) -> (B,).
 
-    eps (B, P, N) uniform in [0, 1) (drawn from `generator` when None). See the module docstring ("votes" form).
+    eps (B, P, N) uniform in [0, 1) (drawn from `generator` when None); sorted_stat, stat sorted along its last axis
+    when the caller has it. See the module docstring ("votes" form).
     """
     b, k, n = stat.shape
     i, j = pair_indices(k, stat.device)
     if eps is None:
         eps = torch.rand(b, len(i), n, generator=generator, dtype=stat.dtype).to(stat.device)
+    if stat.device.type == "cpu" and jit.available():
+        srt = None if sorted_stat is None else sorted_stat.detach().contiguous().numpy()
+        frac = _flat_fraction_jit(stat.contiguous().numpy(), eps.to(stat.dtype).contiguous().numpy(), i.numpy(),
+                                  j.numpy(), srt)
+        return torch.as_tensor(frac, dtype=stat.dtype)
     vi, vj = stat[:, i], stat[:, j]
     x = (eps * vi + (1 - eps) * vj).contiguous()
     if stat.device.type == "cpu":
@@ -200,6 +212,71 @@ def _flat_fraction_numpy(stat: np.ndarray, x: np.ndarray, i: np.ndarray, j: np.n
     for r in range(b * p):
         eq[r] = np.count_nonzero(np.searchsorted(si[r], xs[r], "right") == np.searchsorted(sj[r], xs[r], "right"))
     return (eq.reshape(b, p) / n).mean(-1)
+
+
+def _flat_fraction_jit(stat: np.ndarray, eps: np.ndarray, i: np.ndarray, j: np.ndarray,
+                       sorted_stat: np.ndarray | None = None) -> np.ndarray:
+    """CPU path of critic_flat_fraction with numba: stat (B, K, N), eps (B, P, N) -> (B,), the same counts as
+    _flat_fraction_numpy; the interpolates are formed in numba (the same float operations as torch's) and each row's
+    two searches per interpolate become one merge of sorted rows (_flat_counts, rows in parallel)."""
+    n = stat.shape[-1]
+    i, j = i.astype(np.int64), j.astype(np.int64)
+    xs = np.sort(jit.compile_kernel(_interpolates)(stat, eps, i, j), axis=-1)
+    srt = np.sort(stat, axis=-1) if sorted_stat is None else sorted_stat
+    eq = jit.compile_kernel(_flat_counts)(srt, xs, i, j)
+    return (eq / n).mean(-1)
+
+
+_prange = range  # numba.prange once compiled (keygnet.jit.compile_kernel)
+
+
+def _interpolates(stat, eps, i, j):  # pragma: no cover - compiled by numba (jit.compile_kernel)
+    """x (B, P, N) = eps * stat[:, i] + (1 - eps) * stat[:, j], operation by operation as torch computes it."""
+    b, p, n = eps.shape
+    out = np.empty(eps.shape, stat.dtype)
+    for r in _prange(b * p):
+        bb, pp = r // p, r % p
+        for m in range(n):
+            e = eps[bb, pp, m]
+            out[bb, pp, m] = e * stat[bb, i[pp], m] + (1 - e) * stat[bb, j[pp], m]
+    return out
+
+
+def _flat_counts(s, xs, i, j):  # pragma: no cover - compiled by numba (jit.compile_kernel)
+    """counts (B, P): how many xs[b, p, m] have #(s[b, i_p] <= x) == #(s[b, j_p] <= x); s and xs sorted rows.
+
+    The two counts come from two branch-free merges of the sorted x with the sorted rows padded by +inf, run
+    interleaved (the per-step branches of a two-pointer merge mispredict about half the time on these data, and
+    each merge alone is one chain of dependent loads).
+    """
+    b, p, n = xs.shape
+    out = np.zeros((b, p), np.int64)
+    for r in _prange(b * p):
+        bb, pp = r // p, r % p
+        xr = xs[bb, pp]
+        pi = np.empty(n + 1, s.dtype)
+        pj = np.empty(n + 1, s.dtype)
+        pi[:n] = s[bb, i[pp]]
+        pj[:n] = s[bb, j[pp]]
+        pi[n] = np.inf
+        pj[n] = np.inf
+        fi = np.empty(2 * n + 1, np.int64)  # a merge that has recorded all n counts writes past them until the
+        fj = np.empty(2 * n + 1, np.int64)  # other one ends: at most 2n steps
+        ci = cj = mi = mj = 0
+        for _ in range(2 * n):  # each merge takes a row value while it is <= x, else records its count for x
+            ti = pi[ci] <= xr[min(mi, n - 1)]
+            tj = pj[cj] <= xr[min(mj, n - 1)]
+            fi[mi] = ci
+            fj[mj] = cj
+            ci += ti
+            cj += tj
+            mi += 1 - ti
+            mj += 1 - tj
+        cnt = 0
+        for m in range(n):
+            cnt += fi[m] == fj[m]
+        out[bb, pp] = cnt
+    return out
 
 
 def input_gradient_penalty(raw_fn, points: torch.Tensor, colors: torch.Tensor | None) -> torch.Tensor:
@@ -231,7 +308,7 @@ def keygnet_loss(keypoints: torch.Tensor, points: torch.Tensor, unit: torch.Tens
     half box sizes, are needed by dispersion_frame "box"; floor (B,) mm is an optional per-segment separation floor.
     """
     stat = scaled_statistic(config.vote_type, points, keypoints, unit, R, t, K)
-    vote = pairwise_vote_distance(stat, config.metric, config.bins, config.bandwidth)
+    vote, stat_sorted = _vote_distance_and_sorted(stat, config.metric, config.bins, config.bandwidth)
     if config.dispersion_frame == "box":
         if half_sizes is None:
             raise ValueError('dispersion_frame "box" needs the half box size of each segment\'s object')
@@ -240,7 +317,7 @@ def keygnet_loss(keypoints: torch.Tensor, points: torch.Tensor, unit: torch.Tens
         disp = dispersion(keypoints, unit, config.gamma)
     zeros = vote.new_zeros(vote.shape)
     if config.gp_lambda > 0 and config.gp_form == "votes":
-        penalty = config.gp_lambda * critic_flat_fraction(stat.detach(), gp_eps)
+        penalty = config.gp_lambda * critic_flat_fraction(stat.detach(), gp_eps, sorted_stat=stat_sorted)
     elif config.gp_lambda > 0 and config.gp_form == "input" and input_penalty is not None:
         penalty = config.gp_lambda * input_penalty
     else:
