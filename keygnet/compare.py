@@ -385,16 +385,19 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
     return save_figure(fig, path, dpi=120)
 
 
-def keygnet_family(readout: str | None, anchor: str | None = None) -> str:
+def keygnet_family(readout: str | None, anchor: str | None = None, started: bool = False) -> str:
     """The family of a KeyGNet read-out: "keygnet" for the default model read-out, else "keygnet (R read-out)";
-    " from H" appended for a run trained with the separation floor of keypoint set H (`train --keep-separation-of`)."""
+    " from H" appended for a run trained with the separation floor of keypoint set H (`train --keep-separation-of`),
+    " started from H" for a run that started from H (`train --start-from`)."""
     base = "keygnet" if readout in (None, "model") else f"keygnet ({readout} read-out)"
-    return f"{base} from {anchor}" if anchor else base
+    if not anchor:
+        return base
+    return f"{base} {'started from' if started else 'from'} {anchor}"
 
 
 def parse_keygnet_family(fam: str) -> tuple[str | None, str | None]:
     """(read-out or None for the model read-out, anchor or None) of a keygnet_family name."""
-    m = re.fullmatch(r"keygnet(?: \((\w+) read-out\))?(?: from (.+))?", fam)
+    m = re.fullmatch(r"keygnet(?: \((\w+) read-out\))?(?: (?:started )?from (.+))?", fam)
     if m is None:
         raise ConfigError(f"not a KeyGNet family name: {fam!r}")
     return m.group(1), m.group(2)
@@ -403,7 +406,8 @@ def parse_keygnet_family(fam: str) -> tuple[str | None, str | None]:
 def keygnet_set_name(fam: str, weight: float) -> str:
     """The set name of a KeyGNet family at a dispersion weight, e.g. "KeyGNet segments from RCVPose w=0.3"."""
     readout, anchor = parse_keygnet_family(fam)
-    return ("KeyGNet" + (f" {readout}" if readout else "") + (f" from {anchor}" if anchor else "")
+    how = " started from " if " started from " in fam else " from "
+    return ("KeyGNet" + (f" {readout}" if readout else "") + (f"{how}{anchor}" if anchor else "")
             + f" w={weight_label(weight)}")
 
 
@@ -424,7 +428,8 @@ def load_keygnet_sets(paths: Sequence[str | Path], known_obj_ids=None) -> dict[s
         w = ks.params.get("dispersion_weight")
         if w is None:
             raise ConfigError(f"{p}: keypoint file has no params.dispersion_weight (not a `keygnet train` read-out?)")
-        fam = keygnet_family(ks.params.get("readout"), ks.params.get("separation_anchor") or None)
+        fam = keygnet_family(ks.params.get("readout"), ks.params.get("separation_anchor") or None,
+                             started="start" in ks.params)
         if float(w) in out.get(fam, {}):
             raise ConfigError(f"{p}: two KeyGNet files with dispersion weight {w} and the {fam} read-out")
         out.setdefault(fam, {})[float(w)] = ks

@@ -59,10 +59,18 @@ def test_keygnet_runs_with_a_separation_anchor_form_their_own_family(tmp_path):
                                                     params={**params, "readout": "segments"}))
     fams = load_keygnet_sets([tmp_path / "a.json", tmp_path / "s.json"], [1])
     assert set(fams) == {"keygnet from RCVPose", "keygnet (segments read-out) from RCVPose"}
+    save_keypoints(tmp_path / "st.json", KeypointSet(kp, "keygnet", "radial", 0, "x",
+                                                     params={**params, "start": "from the start keypoints"}))
+    assert set(load_keygnet_sets([tmp_path / "st.json"], [1])) == {"keygnet started from RCVPose"}
     for readout, anchor in ((None, None), ("segments", None), (None, "RCVPose"), ("segments", "BBox-min")):
         assert parse_keygnet_family(keygnet_family(readout, anchor)) == (readout, anchor)
     assert keygnet_set_name("keygnet (segments read-out) from BBox-min", 0.3) == "KeyGNet segments from BBox-min w=0.3"
     assert keygnet_set_name("keygnet", 0.3) == "KeyGNet w=0.3"
+    started = keygnet_family(None, "RCVPose", started=True)  # `train --start-from`: its own family, same anchor
+    assert started == "keygnet started from RCVPose" and started != keygnet_family(None, "RCVPose")
+    assert parse_keygnet_family(started) == (None, "RCVPose")
+    assert keygnet_set_name(started, 0.01) == "KeyGNet started from RCVPose w=0.01"
+    assert keygnet_family(None, None, started=True) == "keygnet"
     with pytest.raises(Exception, match="not a KeyGNet family"):
         parse_keygnet_family("optimize")
 

@@ -168,3 +168,58 @@ def test_train_cli_keeps_the_separation_of_a_keypoint_file(tmp_path):
                                       "--keep-separation-margin", "1.1"])
     cfg = build_config(args)
     assert cfg.separation_floors == pytest.approx({1: 22.0}) and cfg.separation_anchor == "RCVPose"
+
+
+def test_a_network_started_from_keypoints_returns_them_untrained_and_trains_away(tiny, tmp_path):
+    import numpy as np
+
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.model.keygnet import KeyGNet, ObjectFrames
+
+    root, seg = tiny
+    ds = BopDataset(root)
+    rng = np.random.default_rng(0)
+    start = {o: (rng.normal(size=(3, 3)) * 0.3 * ds.models_info[o].diameter).tolist() for o in ds.obj_ids}
+    frames = ObjectFrames.from_models_info(ds.models_info)
+    cfg = tiny_config(epochs=2, start_keypoints=start, separation_anchor="S").validate()
+    net = KeyGNet(3, cfg.model, frames, cfg.bound, cfg.bound_radius,
+                  np.stack([np.asarray(start[o]) for o in frames.obj_ids]))
+    pts = torch.randn(2, 48, 3) * 20
+    rows = torch.tensor([0, len(frames.obj_ids) - 1])
+    out = net.eval()(pts, torch.rand(2, 48, 3), rows)
+    want = torch.tensor(np.stack([start[frames.obj_ids[0]], start[frames.obj_ids[-1]]]), dtype=torch.float32)
+    torch.testing.assert_close(out, want, rtol=0, atol=1e-3)  # the start, through tanh/atanh in float32
+    res = train(cfg, seg, tmp_path / "run", progress=False)
+    kp = load_keypoints(res.keypoints_path)
+    moved = [float(np.abs(np.asarray(kp.keypoints[o]) - np.asarray(start[o])).max()) for o in ds.obj_ids]
+    assert 0 < max(moved) < 0.5 * max(ds.models_info[o].diameter for o in ds.obj_ids)  # changed, from the start
+    back = load_config(tmp_path / "run" / "config.yaml")
+    assert back.to_dict() == cfg.to_dict()  # the start keypoints included, to the last digit
+    net2, _ = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "best.pt"))
+    assert net2.has_start and kp.params["separation_anchor"] == "S"
+    with pytest.raises(ConfigError, match="missing"):
+        train(tiny_config(epochs=1, start_keypoints={ds.obj_ids[0]: start[ds.obj_ids[0]]}), seg, tmp_path / "bad",
+              progress=False)
+    with pytest.raises(ConfigError, match="3 finite"):
+        tiny_config(start_keypoints={1: [[0.0, 0, 0]]}).validate()
+    with pytest.raises(ConfigError, match="shared"):
+        tiny_config(start_keypoints=start, readout="shared").validate()
+
+
+def test_train_cli_starts_from_a_keypoint_file(tmp_path):
+    import numpy as np
+
+    from keygnet.cli import build_parser
+    from keygnet.cli.train import build_config
+    from keygnet.keypoints.io import KeypointSet, save_keypoints
+
+    kps = {1: np.array([[0.0, 0, 0], [20, 0, 0], [0, 50, 0]])}
+    save_keypoints(tmp_path / "BBox-min.json", KeypointSet(kps, "bbox", "radial"))
+    save_keypoints(tmp_path / "other.json", KeypointSet(kps, "fps", "radial"))
+    base = ["train", "--segments", "s.npz", "--out", "r", "--preset", "cpu"]
+    cfg = build_config(build_parser().parse_args(base + ["--start-from", str(tmp_path / "BBox-min.json")]))
+    assert cfg.start_keypoints == {1: kps[1].tolist()} and cfg.separation_anchor == "BBox-min"
+    both = base + ["--start-from", str(tmp_path / "BBox-min.json"), "--keep-separation-of", str(tmp_path / "other.json")]
+    with pytest.raises(ConfigError, match="anchor-name"):
+        build_config(build_parser().parse_args(both))
+    assert build_config(build_parser().parse_args(both + ["--anchor-name", "X"])).separation_anchor == "X"

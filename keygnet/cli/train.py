@@ -70,7 +70,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "--keep-separation-margin x its closest-pair distance apart (a per-object separation floor)")
     p.add_argument("--keep-separation-margin", type=float, default=1.02,
                    help="margin over that closest-pair distance (the floor is a soft penalty; default 1.02)")
-    p.add_argument("--anchor-name", help="name of that keypoint set, for `keygnet compare` (default: its file stem)")
+    p.add_argument("--start-from", type=Path, metavar="KP.json",
+                   help="keypoint file (e.g. a heuristic's, with every object): the network predicts a change of "
+                        "these keypoints and starts from them (its last layer starts at zero)")
+    p.add_argument("--anchor-name", help="name of the keypoint set of --keep-separation-of / --start-from, for "
+                                         "`keygnet compare` (default: its file stem)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_loss_arguments(p)
     p.set_defaults(func=run)
@@ -105,6 +109,20 @@ def build_config(args: argparse.Namespace):
         kp = load_keypoints(args.keep_separation_of)
         cfg.separation_floors = separation_floors_from(kp.keypoints, args.keep_separation_margin)
         cfg.separation_anchor = args.anchor_name or Path(args.keep_separation_of).stem
+    if getattr(args, "start_from", None):
+        import numpy as np
+
+        from ..errors import ConfigError
+        from ..keypoints.io import load_keypoints
+
+        kp = load_keypoints(args.start_from)
+        cfg.start_keypoints = {int(o): np.asarray(k, dtype=float).tolist() for o, k in kp.keypoints.items()}
+        if not cfg.separation_anchor:
+            cfg.separation_anchor = args.anchor_name or Path(args.start_from).stem
+        elif getattr(args, "keep_separation_of", None) and Path(args.start_from).resolve() != Path(
+                args.keep_separation_of).resolve() and not args.anchor_name:
+            raise ConfigError("--start-from and --keep-separation-of name different files: say which set the run "
+                              "is anchored to with --anchor-name")
     return cfg.validate()
 
 

@@ -116,7 +116,10 @@ class KeyGNet(nn.Module):
     """Segments (B, N, 3) mm + rgb (B, N, 3) + object rows (B,) -> keypoints (B, N_K, 3) mm in the object frame."""
 
     def __init__(self, num_keypoints: int, backbone: DGCNNConfig, frames: ObjectFrames, bound: str = "sphere",
-                 bound_radius: float = 2.0):
+                 bound_radius: float = 2.0, start: np.ndarray | None = None):
+        """start (O, N_K, 3) mm, in frames.obj_ids order: optional start keypoints per object; the network then
+        predicts a change of them (its raw output is added to the start's raw value, its last layer starts at zero,
+        so an untrained network returns the start)."""
         super().__init__()
         if num_keypoints < 3:
             raise ValueError("at least 3 keypoints are needed to recover a pose")
@@ -132,6 +135,16 @@ class KeyGNet(nn.Module):
         self.register_buffer("bound_scales", torch.as_tensor(
             frames.bound_scales(bound, self.bound_radius) if bound != "none" else np.ones((len(frames.obj_ids), 3)),
             dtype=torch.float32))
+        self.has_start = start is not None
+        if start is not None:
+            st = torch.as_tensor(np.asarray(start, dtype=np.float32))
+            if st.shape != (len(frames.obj_ids), self.num_keypoints, 3) or not bool(torch.isfinite(st).all()):
+                raise ValueError(f"start keypoints must be finite, ({len(frames.obj_ids)}, {self.num_keypoints}, 3) mm; "
+                                 f"got {tuple(st.shape)}")
+            self.register_buffer("start_raw", raw_from_keypoints(st, bound, self.centers, self.bound_scales,
+                                                                 self.scale))
+            nn.init.zeros_(self.net.head.weight)
+            nn.init.zeros_(self.net.head.bias)
 
     @property
     def dropout_width(self) -> int:
@@ -145,6 +158,8 @@ class KeyGNet(nn.Module):
 
     def to_keypoints(self, raw: torch.Tensor, obj_rows: torch.Tensor) -> torch.Tensor:
         """Raw outputs (B, N_K, 3) of segments of objects at rows obj_rows (B,) -> keypoints (B, N_K, 3) mm."""
+        if self.has_start:
+            raw = raw + self.start_raw[obj_rows]
         return keypoints_from_raw(raw, self.bound, self.centers[obj_rows], self.bound_scales[obj_rows], self.scale)
 
     def forward(self, points_mm: torch.Tensor, colors: torch.Tensor | None, obj_rows: torch.Tensor,

@@ -19,6 +19,8 @@ from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
 from ..errors import ConfigError
 from ..model.dgcnn import DGCNNConfig
 from .loss import LossConfig
@@ -72,8 +74,11 @@ class TrainConfig:
     # obj_id -> mm: that object's keypoints are held at least this far apart (pairwise, by the loss's separation
     # floor), e.g. a heuristic's closest-pair distance (`keygnet train --keep-separation-of KP.json`)
     separation_floors: dict[int, float] = field(default_factory=dict)
-    separation_anchor: str = ""  # the name of the keypoint set the floors come from ("" = none; `keygnet compare`
-    # compares a run with an anchor only with the heuristic of that name)
+    separation_anchor: str = ""  # the name of the keypoint set the floors (or the start) come from ("" = none;
+    # `keygnet compare` compares a run with an anchor only with the keypoint set of that name)
+    # obj_id -> (num_keypoints, 3) mm: the network predicts a change of these keypoints, starting from them
+    # (`keygnet train --start-from KP.json`); empty = from scratch, as the paper
+    start_keypoints: dict[int, list] = field(default_factory=dict)
 
     @property
     def vote_type(self) -> str:
@@ -103,6 +108,23 @@ class TrainConfig:
         if bad:
             raise ConfigError(f"separation_floors must be finite and >= 0 mm, got {bad}")
         self.separation_floors = dict(sorted(floors.items()))
+        if not isinstance(self.start_keypoints, Mapping):
+            raise ConfigError("start_keypoints must map object ids to (num_keypoints, 3) keypoints in mm")
+        start = {}
+        for k, v in self.start_keypoints.items():
+            try:
+                a = np.asarray(v, dtype=float)
+                key = int(k)
+            except (TypeError, ValueError):
+                raise ConfigError(f"start_keypoints of object {k!r} is not a list of (x, y, z) mm") from None
+            if a.shape != (self.num_keypoints, 3) or not np.all(np.isfinite(a)):
+                raise ConfigError(f"start_keypoints of object {k} must be {self.num_keypoints} finite (x, y, z) mm, "
+                                  f"got shape {a.shape}")
+            start[key] = a.tolist()
+        self.start_keypoints = dict(sorted(start.items()))
+        if self.start_keypoints and self.readout == "shared":
+            raise ConfigError("start_keypoints are per object; the 'shared' read-out averages objects (use 'model' "
+                              "or 'segments')")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -116,8 +138,6 @@ class TrainConfig:
 
 def separation_floors_from(keypoints: Mapping[int, Any], margin: float = 1.02) -> dict[int, float]:
     """{obj_id: margin x the closest-pair distance (mm)} of per-object keypoint sets {obj_id: (K, 3) mm}."""
-    import numpy as np
-
     from ..optimize import min_pair_distance
 
     if not (math.isfinite(margin) and margin > 0):

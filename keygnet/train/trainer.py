@@ -240,9 +240,22 @@ class TrainResult:
     history: list[dict[str, Any]]
 
 
+def _start_array(config: TrainConfig, frames: ObjectFrames) -> np.ndarray | None:
+    """config.start_keypoints as (O, K, 3) mm in frames.obj_ids order (None when empty); every object needs one."""
+    if not config.start_keypoints:
+        return None
+    missing = [o for o in frames.obj_ids if o not in config.start_keypoints]
+    unknown = sorted(set(config.start_keypoints) - set(frames.obj_ids))
+    if missing or unknown:
+        raise ConfigError(f"start_keypoints must give every object of models_info.json a start: missing {missing}"
+                          + (f", unknown objects {unknown}" if unknown else ""))
+    return np.stack([np.asarray(config.start_keypoints[o], dtype=np.float32) for o in frames.obj_ids])
+
+
 def _build(config: TrainConfig, frames: ObjectFrames, device: torch.device) -> KeyGNet:
     torch.manual_seed(config.seed)
-    net = KeyGNet(config.num_keypoints, config.model, frames, config.bound, config.bound_radius)
+    net = KeyGNet(config.num_keypoints, config.model, frames, config.bound, config.bound_radius,
+                  _start_array(config, frames))
     return net.to(device)
 
 
@@ -280,7 +293,8 @@ def model_from_checkpoint(state: dict, device: torch.device | str = "cpu") -> tu
     """Rebuild the network (eval mode) and its config from a checkpoint dict."""
     config = config_from_dict(state["config"])
     frames = ObjectFrames.from_json(state["frames"])
-    net = KeyGNet(config.num_keypoints, config.model, frames, config.bound, config.bound_radius)
+    net = KeyGNet(config.num_keypoints, config.model, frames, config.bound, config.bound_radius,
+                  _start_array(config, frames))
     net.load_state_dict(state["model"])
     return net.to(device).eval(), config
 
@@ -444,6 +458,8 @@ def train(config: TrainConfig, segments: str | Path | SegmentSet, out_dir: str |
                                     "metric": config.loss.metric, "readout_info": {str(k): v for k, v in ro.info.items()},
                                     **({"separation_anchor": config.separation_anchor} if config.separation_anchor
                                        else {}),
+                                    **({"start": "from the start keypoints of config.yaml"}
+                                       if config.start_keypoints else {}),
                                     **({"separation_floors": {str(k): v for k, v in floors.items()}} if floors
                                        else {})})
         kp_path = save_keypoints(out / "keypoints.json", kpset)
