@@ -223,3 +223,27 @@ def test_train_cli_starts_from_a_keypoint_file(tmp_path):
     with pytest.raises(ConfigError, match="anchor-name"):
         build_config(build_parser().parse_args(both))
     assert build_config(build_parser().parse_args(both + ["--anchor-name", "X"])).separation_anchor == "X"
+
+
+def test_readout_of_a_finished_run_by_another_mode(tiny, tmp_path):
+    import numpy as np
+
+    from keygnet.cli import main
+    from keygnet.train.readout import read_out_run
+
+    root, seg = tiny
+    res = train(tiny_config(epochs=1), seg, tmp_path / "run", progress=False)
+    written = load_keypoints(res.keypoints_path)
+    again = read_out_run(tmp_path / "run", "model")  # the training's own read-out, reproduced
+    for o in written.obj_ids:
+        np.testing.assert_allclose(again.keypoints[o], written.keypoints[o], rtol=0, atol=1e-9)
+    assert again.params["dispersion_weight"] == written.params["dispersion_weight"]
+    by_seg = read_out_run(tmp_path / "run", "segments", seg)
+    assert by_seg.params["readout"] == "segments"
+    assert all(v["source"] == "segments" and v["spread_mm"] >= 0 for v in by_seg.params["readout_info"].values())
+    with pytest.raises(ConfigError, match="segment cache"):
+        read_out_run(tmp_path / "run", "segments")
+    assert main(["readout", str(tmp_path / "run"), "--segments", str(seg), "--out", str(tmp_path / "s.json")]) == 0
+    cli = load_keypoints(tmp_path / "s.json")
+    for o in cli.obj_ids:
+        np.testing.assert_allclose(cli.keypoints[o], by_seg.keypoints[o])

@@ -22,6 +22,7 @@ COMMAND_MODULES: list[str] = [
     "analyze",
     "export",
     "train",
+    "readout",
     "optimize",
     "compare",
     "pose",

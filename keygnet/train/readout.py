@@ -123,3 +123,41 @@ def model_loader(dataset_root) -> Callable[[int], object]:
 
 def keypoints_as_mapping(kps: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
     return {int(k): np.asarray(v, float) for k, v in kps.items()}
+
+
+def read_out_run(run_dir, mode: str = "segments", segments: SegmentSet | str | None = None,
+                 dataset_root=None, checkpoint: str = "best.pt", device: torch.device | str = "cpu"):
+    """A trained run's keypoints read out again, by `mode`, from RUN/checkpoint -> KeypointSet.
+
+    The params are those of RUN/keypoints.json when it exists (else the checkpoint's essentials), with the read-out
+    fields replaced; dataset_root defaults to the checkpoint's dataset; "segments" needs `segments` (a cache or path).
+    """
+    from pathlib import Path
+
+    from ..errors import ConfigError
+    from ..keypoints.io import KeypointSet, load_keypoints
+    from .trainer import load_checkpoint, model_from_checkpoint
+
+    run_dir = Path(run_dir)
+    state = load_checkpoint(run_dir / checkpoint)
+    net, config = model_from_checkpoint(state, device)
+    if mode == "segments" and segments is None:
+        raise ConfigError("the 'segments' read-out needs the segments (a segment cache)")
+    seg = SegmentSet.load(segments) if isinstance(segments, (str, Path)) else segments
+    root = dataset_root or state.get("dataset")
+    if root is None:
+        raise ConfigError(f"{run_dir / checkpoint}: no dataset recorded; give the dataset root")
+    from ..bop.dataset import BopDataset
+
+    obj_ids = list(BopDataset(root).obj_ids)
+    ro = read_out(net, mode, model_loader(root), obj_ids, seg, points=config.readout_points or config.points,
+                  seed=config.seed, device=device)
+    kp_file = run_dir / "keypoints.json"
+    params = dict(load_keypoints(kp_file).params) if kp_file.is_file() else {
+        "epochs": len(state.get("history", [])), "dispersion_weight": config.loss.dispersion_weight,
+        **({"separation_anchor": config.separation_anchor} if config.separation_anchor else {}),
+        **({"start": "from the start keypoints of config.yaml"} if config.start_keypoints else {})}
+    params.update({"readout": ro.mode, "readout_info": {str(k): v for k, v in ro.info.items()},
+                   "checkpoint": checkpoint})
+    return KeypointSet(ro.keypoints, method="keygnet", vote_type=config.vote_type, seed=config.seed,
+                       dataset=str(Path(root).resolve()), params=params)
