@@ -219,6 +219,7 @@ def test_train_cli_starts_from_a_keypoint_file(tmp_path):
     base = ["train", "--segments", "s.npz", "--out", "r", "--preset", "cpu"]
     cfg = build_config(build_parser().parse_args(base + ["--start-from", str(tmp_path / "BBox-min.json")]))
     assert cfg.start_keypoints == {1: kps[1].tolist()} and cfg.separation_anchor == "BBox-min"
+    assert not cfg.object_mean and build_config(build_parser().parse_args(base + ["--object-mean-keypoints"])).object_mean
     both = base + ["--start-from", str(tmp_path / "BBox-min.json"), "--keep-separation-of", str(tmp_path / "other.json")]
     with pytest.raises(ConfigError, match="anchor-name"):
         build_config(build_parser().parse_args(both))
@@ -247,3 +248,20 @@ def test_readout_of_a_finished_run_by_another_mode(tiny, tmp_path):
     cli = load_keypoints(tmp_path / "s.json")
     for o in cli.obj_ids:
         np.testing.assert_allclose(cli.keypoints[o], by_seg.keypoints[o])
+
+
+def test_object_mean_keypoints_scores_each_segment_with_its_objects_mean(tiny, tmp_path):
+    from keygnet.train.trainer import object_mean_keypoints
+
+    kps = torch.arange(5 * 3 * 3, dtype=torch.float64).view(5, 3, 3).requires_grad_(True)
+    rows = torch.tensor([2, 0, 2, 2, 0])
+    out = object_mean_keypoints(kps, rows)
+    assert torch.allclose(out[0], kps[[0, 2, 3]].mean(0)) and torch.allclose(out[1], kps[[1, 4]].mean(0))
+    assert torch.equal(out[0], out[3]) and torch.equal(out[1], out[4])
+    (out[1].sum()).backward()  # the mean's gradient reaches both segments of object row 0, equally
+    assert torch.allclose(kps.grad[1], torch.full((3, 3), 0.5, dtype=torch.float64)) and torch.count_nonzero(kps.grad[[0, 2, 3]]) == 0
+    _, seg = tiny
+    plain = train(tiny_config(epochs=1), seg, tmp_path / "plain", progress=False)
+    mean = train(tiny_config(epochs=1, object_mean=True), seg, tmp_path / "mean", progress=False)
+    assert mean.history[0]["train_loss"] != plain.history[0]["train_loss"]  # the option reaches the loss
+    assert load_config(tmp_path / "mean" / "config.yaml").object_mean

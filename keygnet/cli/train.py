@@ -73,6 +73,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start-from", type=Path, metavar="KP.json",
                    help="keypoint file (e.g. a heuristic's, with every object): the network predicts a change of "
                         "these keypoints and starts from them (its last layer starts at zero)")
+    p.add_argument("--object-mean-keypoints", action="store_true",
+                   help="score each segment with its object's mean keypoints over the batch (not its own)")
     p.add_argument("--anchor-name", help="name of the keypoint set of --keep-separation-of / --start-from, for "
                                          "`keygnet compare` (default: its file stem)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -96,6 +98,8 @@ def build_config(args: argparse.Namespace):
         v = getattr(args, flag, None)
         if v is not None:
             setattr(cfg, name, v)
+    if getattr(args, "object_mean_keypoints", False):
+        cfg.object_mean = True
     if args.optimizer:
         cfg.optim.name = args.optimizer
     if args.lr is not None:

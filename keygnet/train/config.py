@@ -79,6 +79,9 @@ class TrainConfig:
     # obj_id -> (num_keypoints, 3) mm: the network predicts a change of these keypoints, starting from them
     # (`keygnet train --start-from KP.json`); empty = from scratch, as the paper
     start_keypoints: dict[int, list] = field(default_factory=dict)
+    # score every segment with the mean keypoints of its object's segments in the (micro-)batch instead of its own
+    # (`--object-mean-keypoints`): the network cannot lower the loss by adapting its keypoints to one view
+    object_mean: bool = False
 
     @property
     def vote_type(self) -> str:

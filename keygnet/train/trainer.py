@@ -202,6 +202,8 @@ def compute_loss(net: torch.nn.Module, core: KeyGNet, config: TrainConfig, data:
     lc = config.loss
     drop = noise_rows.dropout.to(pts.device) if train else None
     kps = net(pts, cols if config.model.use_color else None, data.rows[ids], drop)
+    if config.object_mean:
+        kps = object_mean_keypoints(kps, data.rows[ids])
     input_pen = None
     if train and lc.gp_form == "input" and lc.gp_lambda > 0:
         input_pen = input_gradient_penalty(lambda p, c: core.raw(p, c, drop), pts,
@@ -213,6 +215,14 @@ def compute_loss(net: torch.nn.Module, core: KeyGNet, config: TrainConfig, data:
                          data.half_sizes[ids] if data.half_sizes is not None else None,
                          data.floor[ids] if data.floor is not None else None)
     return terms, kps
+
+
+def object_mean_keypoints(kps: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Each segment's keypoints (B, K, 3) replaced by the mean over the segments of its object (rows (B,)) in kps."""
+    uniq, inv = torch.unique(rows, return_inverse=True)
+    sums = torch.zeros((len(uniq),) + kps.shape[1:], dtype=kps.dtype, device=kps.device).index_add(0, inv, kps)
+    counts = torch.bincount(inv, minlength=len(uniq)).to(kps.dtype)
+    return (sums / counts.view(-1, 1, 1))[inv]
 
 
 def _min_pair_distance(kps: torch.Tensor, diameter: torch.Tensor) -> torch.Tensor:
