@@ -7,6 +7,7 @@ import importlib.util
 from typing import Callable
 
 
+@functools.cache
 def available() -> bool:
     """Whether numba is installed (the callers of compiled kernels fall back to numpy or scipy without it)."""
     return importlib.util.find_spec("numba") is not None

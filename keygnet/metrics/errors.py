@@ -196,8 +196,9 @@ class ModelPoints:
 
     @functools.cached_property
     def walk_queries(self) -> np.ndarray:
-        """All points (N, 3) mm in a spatially coherent order, so that each walk starts next to its end."""
-        return nn_walk.coherent_order(self.pts)
+        """All points (N, 3) mm in a spatially coherent order (`tree`'s leaf order, nn_walk.coherent_order), so
+        that each walk starts next to its end."""
+        return np.ascontiguousarray(self.pts[self.tree.indices])
 
     def nearest_distances(self, queries: np.ndarray, workers: int = 1) -> np.ndarray:
         """Exact distance (mm) from each query (M, 3) mm, model frame, to its nearest model point: (M,).

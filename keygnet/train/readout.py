@@ -136,7 +136,7 @@ def read_out_run(run_dir, mode: str = "segments", segments: SegmentSet | str | N
 
     from ..errors import ConfigError
     from ..keypoints.io import KeypointSet, load_keypoints
-    from .trainer import load_checkpoint, model_from_checkpoint
+    from .trainer import keypoint_params, load_checkpoint, model_from_checkpoint
 
     run_dir = Path(run_dir)
     state = load_checkpoint(run_dir / checkpoint)
@@ -153,11 +153,8 @@ def read_out_run(run_dir, mode: str = "segments", segments: SegmentSet | str | N
     ro = read_out(net, mode, model_loader(root), obj_ids, seg, points=config.readout_points or config.points,
                   seed=config.seed, device=device)
     kp_file = run_dir / "keypoints.json"
-    params = dict(load_keypoints(kp_file).params) if kp_file.is_file() else {
-        "epochs": len(state.get("history", [])), "dispersion_weight": config.loss.dispersion_weight,
-        **({"separation_anchor": config.separation_anchor} if config.separation_anchor else {}),
-        **({"start": "from the start keypoints of config.yaml"} if config.start_keypoints else {})}
-    params.update({"readout": ro.mode, "readout_info": {str(k): v for k, v in ro.info.items()},
-                   "checkpoint": checkpoint})
+    fresh = keypoint_params(config, ro, state["best_epoch"], state["best_val"], len(state.get("history", [])))
+    params = dict(load_keypoints(kp_file).params) if kp_file.is_file() else fresh
+    params.update({"readout": fresh["readout"], "readout_info": fresh["readout_info"], "checkpoint": checkpoint})
     return KeypointSet(ro.keypoints, method="keygnet", vote_type=config.vote_type, seed=config.seed,
                        dataset=str(Path(root).resolve()), params=params)

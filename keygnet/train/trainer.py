@@ -262,11 +262,28 @@ def _start_array(config: TrainConfig, frames: ObjectFrames) -> np.ndarray | None
     return np.stack([np.asarray(config.start_keypoints[o], dtype=np.float32) for o in frames.obj_ids])
 
 
+def _network(config: TrainConfig, frames: ObjectFrames) -> KeyGNet:
+    """The KeyGNet that config describes (its start keypoints included), freshly initialised."""
+    return KeyGNet(config.num_keypoints, config.model, frames, config.bound, config.bound_radius,
+                   _start_array(config, frames))
+
+
 def _build(config: TrainConfig, frames: ObjectFrames, device: torch.device) -> KeyGNet:
     torch.manual_seed(config.seed)
-    net = KeyGNet(config.num_keypoints, config.model, frames, config.bound, config.bound_radius,
-                  _start_array(config, frames))
-    return net.to(device)
+    return _network(config, frames).to(device)
+
+
+def keypoint_params(config: TrainConfig, ro, best_epoch: int, best_val: float, epochs: int) -> dict[str, Any]:
+    """The params of a run's keypoint file: how it was trained and read out (ro, a readout.Readout)."""
+    floors = config.separation_floors
+    return {"readout": ro.mode, "best_epoch": best_epoch, "best_val_loss": best_val, "epochs": epochs,
+            "preset": config.preset, "bound": config.bound, "bound_radius": config.bound_radius,
+            "units": config.loss.units, "dispersion_weight": config.loss.dispersion_weight,
+            "gp_form": config.loss.gp_form, "gp_lambda": config.loss.gp_lambda, "metric": config.loss.metric,
+            "readout_info": {str(k): v for k, v in ro.info.items()},
+            **({"separation_anchor": config.separation_anchor} if config.separation_anchor else {}),
+            **({"start": "from the start keypoints of config.yaml"} if config.start_keypoints else {}),
+            **({"separation_floors": {str(k): v for k, v in floors.items()}} if floors else {})}
 
 
 def _optimizer(config: TrainConfig, params) -> tuple[torch.optim.Optimizer, Any]:
@@ -303,8 +320,7 @@ def model_from_checkpoint(state: dict, device: torch.device | str = "cpu") -> tu
     """Rebuild the network (eval mode) and its config from a checkpoint dict."""
     config = config_from_dict(state["config"])
     frames = ObjectFrames.from_json(state["frames"])
-    net = KeyGNet(config.num_keypoints, config.model, frames, config.bound, config.bound_radius,
-                  _start_array(config, frames))
+    net = _network(config, frames)
     net.load_state_dict(state["model"])
     return net.to(device).eval(), config
 
@@ -460,18 +476,7 @@ def train(config: TrainConfig, segments: str | Path | SegmentSet, out_dir: str |
                       points=config.readout_points or config.points, seed=config.seed, device=dev)
         kpset = KeypointSet(ro.keypoints, method="keygnet", vote_type=config.vote_type, seed=config.seed,
                             dataset=str(Path(root).resolve()),
-                            params={"readout": ro.mode, "best_epoch": best_epoch, "best_val_loss": best_val,
-                                    "epochs": done, "preset": config.preset, "bound": config.bound,
-                                    "bound_radius": config.bound_radius, "units": units,
-                                    "dispersion_weight": config.loss.dispersion_weight,
-                                    "gp_form": config.loss.gp_form, "gp_lambda": config.loss.gp_lambda,
-                                    "metric": config.loss.metric, "readout_info": {str(k): v for k, v in ro.info.items()},
-                                    **({"separation_anchor": config.separation_anchor} if config.separation_anchor
-                                       else {}),
-                                    **({"start": "from the start keypoints of config.yaml"}
-                                       if config.start_keypoints else {}),
-                                    **({"separation_floors": {str(k): v for k, v in floors.items()}} if floors
-                                       else {})})
+                            params=keypoint_params(config, ro, best_epoch, best_val, done))
         kp_path = save_keypoints(out / "keypoints.json", kpset)
     if writer is not None:
         writer.close()
