@@ -113,17 +113,19 @@ def loop_loss(kps, pts, unit, cfg: LossConfig, alpha, beta, R, t, K, eps, half, 
     Vote term, the "votes" penalty, the dispersion (box frame: per axis in half box sizes `half` (B, 3), or Euclidean
     in loss units) and the separation floor (fraction of the diameter `diam` (B,)).
     """
-    from keygnet.votes import vote_statistic
+    from keygnet.votes import angular_spread, vector_votes
 
     total = 0.0
     b, k = kps.shape[:2]
     for s in range(b):
         stats = []
         for i in range(k):
-            st = vote_statistic(cfg.vote_type, pts[s:s + 1], kps[s:s + 1, i:i + 1],
-                                R[s:s + 1] if R is not None else None, t[s:s + 1] if t is not None else None,
-                                K[s:s + 1] if K is not None else None)[0, 0]
-            stats.append(st / unit[s] if cfg.vote_type in ("radial", "offset") else st)
+            if cfg.vote_type in ("radial", "offset"):  # the radius, in plain torch (not the library's kernel)
+                st = torch.sqrt(((kps[s, i][None, :] - pts[s]) ** 2).sum(-1) + 1e-9) / unit[s]
+            else:  # the angular spread of PVNet's unit votes, the plain autograd composition
+                st = angular_spread(vector_votes(pts[s:s + 1], kps[s:s + 1, i:i + 1], R[s:s + 1], t[s:s + 1],
+                                                 K[s:s + 1]))[0, 0]
+            stats.append(st)
         vote, disp, pen, sep, npairs, p = 0.0, 0.0, 0.0, 0.0, 0, 0
         for i in range(k):
             for j in range(i + 1, k):

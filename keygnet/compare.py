@@ -254,11 +254,11 @@ def run_comparison(ds, train: SegmentSet, test: SegmentSet, cfg: CompareConfig, 
             sets[name] = ks
     for fam, by_w in keygnet_families(keygnet).items():
         families[fam] = {}
-        anchor = parse_keygnet_family(fam)[1]
-        if anchor:
-            anchors[fam] = anchor
+        family = KeyGNetFamily.parse(fam)
+        if family.anchor:
+            anchors[fam] = family.anchor
         for w, ks in sorted(by_w.items()):
-            name = keygnet_set_name(fam, w)
+            name = family.set_name(w)
             sets[name] = ks
             families[fam][w] = name
     for name, ks in sets.items():
@@ -348,13 +348,18 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
     panels = [*a.objects, "all"]
     ncol = min(3, len(panels))
     nrow = int(math.ceil(len(panels) / ncol))
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.4 * nrow), squeeze=False)
+    n_legend = len(r.heuristics) + len(r.families)
+    legend_rows = int(math.ceil(n_legend / 3))
+    legend_in = 0.2 + 0.16 * legend_rows  # inches below the panels for the legend
+    height = 3.4 * nrow + legend_in
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, height), squeeze=False)
     markers = ["o", "s", "^", "D", "v", "P"]
     colors = {"optimize": "tab:blue", "keygnet": "tab:red"}
-    extra = iter(["tab:green", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
+    tab20 = plt.get_cmap("tab20").colors
+    extra = iter([c for i, c in enumerate(tab20) if i not in (0, 6)])  # 18 more, none tab:blue or tab:red
     for fam in r.families:
         if fam not in colors:
-            colors[fam] = next(extra, "tab:gray")
+            colors[fam] = next(extra, "0.5")
     for ax, obj in zip(axes.flat, panels):
         for i, h in enumerate(r.heuristics):
             if a.has(h, obj):
@@ -367,8 +372,8 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
             if not pts:
                 continue
             xs, ys, ws = zip(*pts)
-            ax.plot(xs, ys, marker="o", color=colors.get(fam, None), ms=3, label=f"{fam} (w sweep)",
-                    ls="--" if fam in r.anchors else "-")
+            ax.plot(xs, ys, marker="s" if fam.startswith("keygnet") else "o", color=colors.get(fam, None), ms=3,
+                    label=f"{fam} (w sweep)", ls="--" if fam in r.anchors else "-")
             for x, y, w in pts:
                 ax.annotate(weight_label(w), (x, y), fontsize=6, xytext=(2, 2), textcoords="offset points")
         ax.axvline(MIN_SEPARATION, color="0.7", lw=0.8, ls="--")
@@ -379,36 +384,59 @@ def plot_tradeoff(r: CompareResult, path: str | Path) -> Path:
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(6, len(labels)), fontsize=7)
-    fig.suptitle(f"{r.config.vote_type}, {r.config.num_keypoints} keypoints: trade-off on held-out segments", fontsize=10)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.96))
+    fig.legend(handles, labels, loc="lower center", ncol=min(3, len(labels)), fontsize=7)
+    fig.suptitle(f"{r.config.vote_type}, {r.config.num_keypoints} keypoints: trade-off on held-out segments "
+                 "(circles: direct optimisation, squares: KeyGNet; dashed: anchored to one heuristic)", fontsize=10)
+    fig.tight_layout(rect=(0, legend_in / height, 1, 1 - 0.35 / height))
     return save_figure(fig, path, dpi=120)
 
 
-def keygnet_family(readout: str | None, anchor: str | None = None, started: bool = False) -> str:
-    """The family of a KeyGNet read-out: "keygnet" for the default model read-out, else "keygnet (R read-out)";
-    " from H" appended for a run trained with the separation floor of keypoint set H (`train --keep-separation-of`),
-    " started from H" for a run that started from H (`train --start-from`)."""
-    base = "keygnet" if readout in (None, "model") else f"keygnet ({readout} read-out)"
-    if not anchor:
-        return base
-    return f"{base} {'started from' if started else 'from'} {anchor}"
+@dataclass(frozen=True)
+class KeyGNetFamily:
+    """How a KeyGNet run was trained and read out, which names its family in the comparison.
 
+    name: "keygnet", then "(R read-out)" for a read-out other than the default model one, "(S-scored)" for training
+    keypoints other than each segment's own (`train --keypoints-from S`), then " from H" for a run trained with the
+    separation floor of keypoint set H (`train --keep-separation-of`) or " started from H" for one that started from H
+    (`train --start-from`). A family with an anchor H is compared with heuristic H only.
+    """
 
-def parse_keygnet_family(fam: str) -> tuple[str | None, str | None]:
-    """(read-out or None for the model read-out, anchor or None) of a keygnet_family name."""
-    m = re.fullmatch(r"keygnet(?: \((\w+) read-out\))?(?: (?:started )?from (.+))?", fam)
-    if m is None:
-        raise ConfigError(f"not a KeyGNet family name: {fam!r}")
-    return m.group(1), m.group(2)
+    readout: str | None = None  # None: the default model read-out
+    scored: str | None = None  # None: each segment scored with its own keypoints (the paper)
+    anchor: str | None = None
+    started: bool = False
 
+    _PATTERN = re.compile(r"keygnet(?: \((\w+) read-out\))?(?: \(([\w-]+)-scored\))?(?: (started )?from (.+))?")
 
-def keygnet_set_name(fam: str, weight: float) -> str:
-    """The set name of a KeyGNet family at a dispersion weight, e.g. "KeyGNet segments from RCVPose w=0.3"."""
-    readout, anchor = parse_keygnet_family(fam)
-    how = " started from " if " started from " in fam else " from "
-    return ("KeyGNet" + (f" {readout}" if readout else "") + (f"{how}{anchor}" if anchor else "")
-            + f" w={weight_label(weight)}")
+    @classmethod
+    def of(cls, params: dict) -> KeyGNetFamily:
+        """The family of a `keygnet train` keypoint file from its params."""
+        readout = params.get("readout")
+        scored = params.get("keypoints_from")
+        anchor = params.get("separation_anchor") or None
+        return cls(None if readout in (None, "model") else readout, None if scored in (None, "segment") else scored,
+                   anchor, bool(anchor) and "start" in params)
+
+    @classmethod
+    def parse(cls, name: str) -> KeyGNetFamily:
+        m = cls._PATTERN.fullmatch(name)
+        if m is None:
+            raise ConfigError(f"not a KeyGNet family name: {name!r}")
+        return cls(m.group(1), m.group(2), m.group(4), bool(m.group(3)))
+
+    @property
+    def name(self) -> str:
+        base = "keygnet" + (f" ({self.readout} read-out)" if self.readout else "") + (
+            f" ({self.scored}-scored)" if self.scored else "")
+        return base + (f" {'started from' if self.started else 'from'} {self.anchor}" if self.anchor else "")
+
+    def set_name(self, weight: float) -> str:
+        """The set name at a dispersion weight, e.g. "KeyGNet segments model-scored started from RCVPose w=0.3"."""
+        words = ["KeyGNet"] + ([self.readout] if self.readout else []) + (
+            [f"{self.scored}-scored"] if self.scored else [])
+        if self.anchor:
+            words.append(f"{'started from' if self.started else 'from'} {self.anchor}")
+        return " ".join(words) + f" w={weight_label(weight)}"
 
 
 def keygnet_families(keygnet) -> dict[str, dict[float, KeypointSet]]:
@@ -421,15 +449,14 @@ def keygnet_families(keygnet) -> dict[str, dict[float, KeypointSet]]:
 
 
 def load_keygnet_sets(paths: Sequence[str | Path], known_obj_ids=None) -> dict[str, dict[float, KeypointSet]]:
-    """KeyGNet keypoint files grouped by read-out (keygnet_family) and labelled by params['dispersion_weight']."""
+    """KeyGNet keypoint files grouped by family (KeyGNetFamily) and labelled by params['dispersion_weight']."""
     out: dict[str, dict[float, KeypointSet]] = {}
     for p in paths:
         ks = load_keypoints(p, known_obj_ids)
         w = ks.params.get("dispersion_weight")
         if w is None:
             raise ConfigError(f"{p}: keypoint file has no params.dispersion_weight (not a `keygnet train` read-out?)")
-        fam = keygnet_family(ks.params.get("readout"), ks.params.get("separation_anchor") or None,
-                             started="start" in ks.params)
+        fam = KeyGNetFamily.of(ks.params).name
         if float(w) in out.get(fam, {}):
             raise ConfigError(f"{p}: two KeyGNet files with dispersion weight {w} and the {fam} read-out")
         out.setdefault(fam, {})[float(w)] = ks

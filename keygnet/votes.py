@@ -145,13 +145,65 @@ def project_points(points_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
 def vector_votes(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                  K: torch.Tensor) -> torch.Tensor:
     """PVNet 2D votes: unit vectors (B, K, N, 2) in the image from each point's pixel to the keypoint's pixel."""
+    k_uv, p_uv = _image_points(points, keypoints, R, t, K)
+    d = k_uv[:, :, None, :] - p_uv[:, None, :, :]
+    return d / torch.sqrt((d * d).sum(-1, keepdim=True) + _EPS)
+
+
+def _image_points(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                  K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixels of the keypoints (B, K, 2) and of the points (B, N, 2) of segments posed by R, t and seen by K."""
     kp = _batched_keypoints(keypoints, points)
     p_cam = torch.einsum("bij,bnj->bni", R, points) + t[:, None, :]
     k_cam = torch.einsum("bij,bkj->bki", R, kp) + t[:, None, :]
-    p_uv = project_points(p_cam, K)
-    k_uv = project_points(k_cam, K)
-    d = k_uv[:, :, None, :] - p_uv[:, None, :, :]
-    return d / torch.sqrt((d * d).sum(-1, keepdim=True) + _EPS)
+    return project_points(k_cam, K), project_points(p_cam, K)
+
+
+def vector_spread(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                  K: torch.Tensor) -> torch.Tensor:
+    """angular_spread(vector_votes(...)) (B, K, N) radians, in one pass each way (closed-form backward)."""
+    return _ImageSpread.apply(*_image_points(points, keypoints, R, t, K))
+
+
+class _ImageSpread(torch.autograd.Function):
+    """Angular spread of the 2D unit votes from pixels p_uv (B, N, 2) to keypoint pixels k_uv (B, K, 2).
+
+    The same float operations as angular_spread(vector_votes) on x and y planes (B, K, N) instead of a last axis of
+    2, and the backward in closed form: for c_n = u_n . m^ (m^ = m / |m|, m the mean unit vote) and a_n = dL/dc_n,
+    dL/du_n = a_n m^ + (I - m^ m^T) (sum_n a_n u_n) / (|m| N), and dL/dd_n = (I - u_n u_n^T) dL/du_n / |d_n|.
+    """
+
+    @staticmethod
+    def forward(ctx, k_uv: torch.Tensor, p_uv: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        dx = k_uv[:, :, None, 0] - p_uv[:, None, :, 0]
+        dy = k_uv[:, :, None, 1] - p_uv[:, None, :, 1]
+        inv = torch.rsqrt(dx * dx + dy * dy + _EPS)
+        ux, uy = dx * inv, dy * inv
+        mx, my = ux.mean(-1, keepdim=True), uy.mean(-1, keepdim=True)
+        s = torch.sqrt(mx * mx + my * my + _EPS)
+        hx, hy = mx / s, my / s
+        c = ux * hx + uy * hy
+        lo, hi = -1 + 1e-6, 1 - 1e-6
+        live = (c >= lo) & (c <= hi)
+        c = c.clamp(lo, hi)
+        ctx.save_for_backward(ux, uy, inv, hx, hy, s, c, live)
+        return torch.acos(c)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:  # type: ignore[override]
+        ux, uy, inv, hx, hy, s, c, live = ctx.saved_tensors
+        a = torch.where(live, -grad * torch.rsqrt(1 - c * c), 0.0)  # dL/dc
+        gx, gy = (a * ux).sum(-1, keepdim=True), (a * uy).sum(-1, keepdim=True)  # dL/dm^
+        along = gx * hx + gy * hy
+        n = ux.shape[-1]
+        gmx, gmy = (gx - hx * along) / (s * n), (gy - hy * along) / (s * n)  # dL/dm, divided by N
+        gux, guy = a * hx + gmx, a * hy + gmy  # dL/du
+        dot = gux * ux + guy * uy
+        gdx, gdy = (gux - dot * ux) * inv, (guy - dot * uy) * inv  # dL/dd
+        gk = torch.stack([gdx.sum(-1), gdy.sum(-1)], -1) if ctx.needs_input_grad[0] else None
+        gp = -torch.stack([gdx.sum(1), gdy.sum(1)], -1) if ctx.needs_input_grad[1] else None
+        return gk, gp
 
 
 def angular_spread(unit_votes: torch.Tensor) -> torch.Tensor:
@@ -183,7 +235,11 @@ def vote_statistic(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor
     """The scalar compared between keypoints' vote distributions (B, K, N): see the module docstring."""
     if vote_type in ("radial", "offset"):
         return radial_votes(points, keypoints)
-    if vote_type in ("vector", "vector3d"):
+    if vote_type == "vector":
+        if R is None or t is None or K is None:
+            raise ValueError("vector votes need the pose (R, t) and the intrinsics K of each segment")
+        return vector_spread(points, keypoints, R, t, K)
+    if vote_type == "vector3d":
         return angular_spread(votes(vote_type, points, keypoints, R, t, K))
     raise ValueError(f"unknown vote type {vote_type!r}; expected one of {', '.join(VOTE_TYPES)}")
 

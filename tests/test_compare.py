@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from keygnet.bop.dataset import BopDataset
-from keygnet.compare import (CompareConfig, domination_table, keygnet_families, keygnet_family, keygnet_set_name,
-                             load_keygnet_sets, parse_keygnet_family, run_comparison, set_file_name)
+from keygnet.compare import (CompareConfig, KeyGNetFamily, domination_table, keygnet_families, load_keygnet_sets,
+                             run_comparison, set_file_name)
 from keygnet.keypoints.io import KeypointSet, save_keypoints
 from keygnet_tiny import make_dataset, make_segments
 
@@ -62,17 +62,25 @@ def test_keygnet_runs_with_a_separation_anchor_form_their_own_family(tmp_path):
     save_keypoints(tmp_path / "st.json", KeypointSet(kp, "keygnet", "radial", 0, "x",
                                                      params={**params, "start": "from the start keypoints"}))
     assert set(load_keygnet_sets([tmp_path / "st.json"], [1])) == {"keygnet started from RCVPose"}
-    for readout, anchor in ((None, None), ("segments", None), (None, "RCVPose"), ("segments", "BBox-min")):
-        assert parse_keygnet_family(keygnet_family(readout, anchor)) == (readout, anchor)
-    assert keygnet_set_name("keygnet (segments read-out) from BBox-min", 0.3) == "KeyGNet segments from BBox-min w=0.3"
-    assert keygnet_set_name("keygnet", 0.3) == "KeyGNet w=0.3"
-    started = keygnet_family(None, "RCVPose", started=True)  # `train --start-from`: its own family, same anchor
-    assert started == "keygnet started from RCVPose" and started != keygnet_family(None, "RCVPose")
-    assert parse_keygnet_family(started) == (None, "RCVPose")
-    assert keygnet_set_name(started, 0.01) == "KeyGNet started from RCVPose w=0.01"
-    assert keygnet_family(None, None, started=True) == "keygnet"
+    F = KeyGNetFamily
+    for fam in (F(), F("segments"), F(anchor="RCVPose"), F("segments", anchor="BBox-min"),
+                F(scored="model", anchor="RCVPose", started=True), F("segments", "object-mean", "BBox-min")):
+        assert F.parse(fam.name) == fam
+    assert F.parse("keygnet (segments read-out) from BBox-min").set_name(0.3) == "KeyGNet segments from BBox-min w=0.3"
+    assert F().set_name(0.3) == "KeyGNet w=0.3"
+    started = F(anchor="RCVPose", started=True)  # `train --start-from`: its own family, same anchor
+    assert started.name == "keygnet started from RCVPose" and started.name != F(anchor="RCVPose").name
+    assert started.set_name(0.01) == "KeyGNet started from RCVPose w=0.01"
+    scored = F(scored="model", anchor="RCVPose", started=True)  # `train --keypoints-from model`: its own family
+    assert scored.name == "keygnet (model-scored) started from RCVPose"
+    assert scored.set_name(0.01) == "KeyGNet model-scored started from RCVPose w=0.01"
+    assert F.of({"readout": "model", "keypoints_from": "segment", "start": "x"}) == F()  # no anchor: not "started"
+    assert F.of({"readout": "model", "keypoints_from": "model", "start": "x", "separation_anchor": "RCVPose"}) == scored
+    save_keypoints(tmp_path / "m.json", KeypointSet(kp, "keygnet", "radial", 0, "x",
+                                                    params={**params, "start": "x", "keypoints_from": "model"}))
+    assert set(load_keygnet_sets([tmp_path / "m.json"], [1])) == {"keygnet (model-scored) started from RCVPose"}
     with pytest.raises(Exception, match="not a KeyGNet family"):
-        parse_keygnet_family("optimize")
+        F.parse("optimize")
 
 
 @pytest.mark.slow

@@ -219,7 +219,11 @@ def test_train_cli_starts_from_a_keypoint_file(tmp_path):
     base = ["train", "--segments", "s.npz", "--out", "r", "--preset", "cpu"]
     cfg = build_config(build_parser().parse_args(base + ["--start-from", str(tmp_path / "BBox-min.json")]))
     assert cfg.start_keypoints == {1: kps[1].tolist()} and cfg.separation_anchor == "BBox-min"
-    assert not cfg.object_mean and build_config(build_parser().parse_args(base + ["--object-mean-keypoints"])).object_mean
+    assert cfg.keypoints_from == "segment"
+    for src in ("object-mean", "model"):
+        assert build_config(build_parser().parse_args(base + ["--keypoints-from", src])).keypoints_from == src
+    with pytest.raises(ConfigError, match="keypoints_from"):
+        tiny_config(keypoints_from="views").validate()
     both = base + ["--start-from", str(tmp_path / "BBox-min.json"), "--keep-separation-of", str(tmp_path / "other.json")]
     with pytest.raises(ConfigError, match="anchor-name"):
         build_config(build_parser().parse_args(both))
@@ -239,6 +243,11 @@ def test_readout_of_a_finished_run_by_another_mode(tiny, tmp_path):
     for o in written.obj_ids:
         np.testing.assert_allclose(again.keypoints[o], written.keypoints[o], rtol=0, atol=1e-9)
     assert again.params["dispersion_weight"] == written.params["dispersion_weight"]
+    assert written.params["keypoints_from"] == "segment"
+    older = json.loads(res.keypoints_path.read_text())  # a file written before a params field existed
+    del older["params"]["keypoints_from"]
+    res.keypoints_path.write_text(json.dumps(older))
+    assert read_out_run(tmp_path / "run", "model").params["keypoints_from"] == "segment"  # filled from the config
     by_seg = read_out_run(tmp_path / "run", "segments", seg)
     assert by_seg.params["readout"] == "segments"
     assert all(v["source"] == "segments" and v["spread_mm"] >= 0 for v in by_seg.params["readout_info"].values())
@@ -262,6 +271,45 @@ def test_object_mean_keypoints_scores_each_segment_with_its_objects_mean(tiny, t
     assert torch.allclose(kps.grad[1], torch.full((3, 3), 0.5, dtype=torch.float64)) and torch.count_nonzero(kps.grad[[0, 2, 3]]) == 0
     _, seg = tiny
     plain = train(tiny_config(epochs=1), seg, tmp_path / "plain", progress=False)
-    mean = train(tiny_config(epochs=1, object_mean=True), seg, tmp_path / "mean", progress=False)
+    mean = train(tiny_config(epochs=1, keypoints_from="object-mean"), seg, tmp_path / "mean", progress=False)
     assert mean.history[0]["train_loss"] != plain.history[0]["train_loss"]  # the option reaches the loss
-    assert load_config(tmp_path / "mean" / "config.yaml").object_mean
+    assert load_config(tmp_path / "mean" / "config.yaml").keypoints_from == "object-mean"
+
+
+def test_model_keypoints_score_every_segment_with_the_read_out(tiny, tmp_path):
+    """keypoints_from 'model': the loss of a segment is the loss of its object's read-out keypoints."""
+    import numpy as np
+
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.segments import SegmentSet
+    from keygnet.train.loss import keygnet_loss
+    from keygnet.train.readout import model_loader, read_out
+    from keygnet.train.trainer import (BatchNoise, ObjectFrames, compute_loss, model_clouds, segment_tensors)
+
+    root, seg_path = tiny
+    cfg = tiny_config(epochs=2, keypoints_from="model", readout_points=40)
+    run = train(cfg, seg_path, tmp_path / "model", progress=False)
+    state = load_checkpoint(tmp_path / "model" / "best.pt")
+    net, config = model_from_checkpoint(state)
+    assert config.keypoints_from == "model"
+    seg = SegmentSet.load(seg_path)
+    frames = ObjectFrames.from_json(state["frames"])
+    data = segment_tensors(seg, frames, config.loss.units, torch.device("cpu"))
+    cp, cc = model_clouds(frames, model_loader(root), 40, config.seed, set(seg.object_ids))
+    data.cloud_points, data.cloud_colors = torch.as_tensor(cp), torch.as_tensor(cc)
+    ro = read_out(net, "model", model_loader(root), BopDataset(root).obj_ids, points=40, seed=config.seed)
+    written = load_keypoints(run.keypoints_path)
+    ids = torch.arange(len(seg))
+    n = data.points.shape[1]
+    noise = BatchNoise(None, torch.rand(len(seg), net.dropout_width), torch.rand(len(seg), 3, n))
+    with torch.no_grad():
+        terms, kps = compute_loss(net, net, config, data, ids, noise, 0.3, 0.7, train=False)
+        expect = np.stack([ro.keypoints[int(o)] for o in seg.obj_ids])
+        np.testing.assert_allclose(kps.double().numpy(), expect, atol=1e-4)  # every segment: its object's read-out
+        for o in written.obj_ids:
+            np.testing.assert_allclose(written.keypoints[o], ro.keypoints[o], atol=1e-4)
+        ref = keygnet_loss(torch.as_tensor(expect, dtype=torch.float32), data.points, data.unit, data.diameter,
+                           config.loss, 0.3, 0.7, gp_eps=noise.gp_eps, half_sizes=data.half_sizes)
+        torch.testing.assert_close(terms.per_segment, ref.per_segment, rtol=1e-4, atol=1e-5)
+    plain = train(tiny_config(epochs=1, readout_points=40), seg_path, tmp_path / "plain", progress=False)
+    assert plain.history[0]["train_loss"] != run.history[0]["train_loss"]

@@ -143,3 +143,30 @@ def test_radial_votes_cpu_kernel_passes_gradcheck():
     pts = tt(PTS[:2, :6], requires_grad=True)
     kps = tt(RNG.normal(scale=60, size=(2, 3, 3)), requires_grad=True)
     assert torch.autograd.gradcheck(radial_votes, (pts, kps))
+
+
+def test_vector_spread_matches_the_autograd_composition():
+    """vector_spread (closed-form backward) == angular_spread(vector_votes) in values and gradients, both inputs."""
+    from keygnet.votes import vector_spread
+
+    pts = tt(PTS, requires_grad=True)
+    kps = tt(RNG.normal(scale=60, size=(B, KP, 3)), requires_grad=True)
+    args = (tt(R), tt(T), tt(K))
+    fast = vector_spread(pts, kps, *args)
+    ref = angular_spread(vector_votes(pts, kps, *args))
+    np.testing.assert_allclose(fast.detach().numpy(), ref.detach().numpy(), rtol=0, atol=1e-12)
+    w = tt(RNG.normal(size=fast.shape))
+    ga = torch.autograd.grad((fast * w).sum(), (pts, kps))
+    gb = torch.autograd.grad((ref * w).sum(), (pts, kps))
+    for a, b in zip(ga, gb):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-9, atol=1e-12)
+    small = (tt(R[:2]), tt(T[:2]), tt(K))
+    assert torch.autograd.gradcheck(lambda p, k: vector_spread(p, k, *small),
+                                    (pts[:2, :7].detach().requires_grad_(), kps[:2, :3].detach().requires_grad_()))
+    # votes that all agree clamp cos to 1 - 1e-6: no gradient there, as torch.clamp gives none
+    line = tt(np.stack([np.zeros(6), np.zeros(6), np.linspace(-30, 30, 6)], 1)[None])  # a line through the camera axis
+    k0 = tt(np.array([[[0.0, 0.0, 100.0]]]), requires_grad=True)
+    eye = (tt(np.eye(3)[None]), tt(np.array([[5.0, 3.0, 700.0]])), tt(K))
+    (gf,) = torch.autograd.grad(vector_spread(line, k0, *eye).sum(), k0)
+    (gr,) = torch.autograd.grad(angular_spread(vector_votes(line, k0, *eye)).sum(), k0)
+    np.testing.assert_allclose(gf.numpy(), gr.numpy(), atol=1e-12)

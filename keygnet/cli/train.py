@@ -37,7 +37,7 @@ def apply_loss_arguments(loss, args: argparse.Namespace) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..train.config import PRESETS, READOUTS
+    from ..train.config import KEYPOINT_SOURCES, PRESETS, READOUTS
     from ..votes import VOTE_TYPES
 
     p = sub.add_parser("train", help="train KeyGNet on a segment cache and write RUN/keypoints.json",
@@ -73,8 +73,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start-from", type=Path, metavar="KP.json",
                    help="keypoint file (e.g. a heuristic's, with every object): the network predicts a change of "
                         "these keypoints and starts from them (its last layer starts at zero)")
-    p.add_argument("--object-mean-keypoints", action="store_true",
-                   help="score each segment with its object's mean keypoints over the batch (not its own)")
+    p.add_argument("--keypoints-from", choices=KEYPOINT_SOURCES,
+                   help="keypoints that score a training segment: the network's output on it (segment, default, "
+                        "the paper), its object's mean output over the batch (object-mean), or the output on its "
+                        "object's model cloud, the read-out's input (model)")
     p.add_argument("--anchor-name", help="name of the keypoint set of --keep-separation-of / --start-from, for "
                                          "`keygnet compare` (default: its file stem)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -94,12 +96,10 @@ def build_config(args: argparse.Namespace):
         cfg.num_keypoints = args.num_keypoints
     for flag, name in (("epochs", "epochs"), ("batch_size", "batch_size"), ("micro_batch", "micro_batch"),
                        ("points", "points"), ("seed", "seed"), ("readout", "readout"), ("bound", "bound"),
-                       ("bound_radius", "bound_radius")):
+                       ("bound_radius", "bound_radius"), ("keypoints_from", "keypoints_from")):
         v = getattr(args, flag, None)
         if v is not None:
             setattr(cfg, name, v)
-    if getattr(args, "object_mean_keypoints", False):
-        cfg.object_mean = True
     if args.optimizer:
         cfg.optim.name = args.optimizer
     if args.lr is not None:

@@ -27,6 +27,8 @@ from .loss import LossConfig
 
 from .readout import READOUTS
 
+KEYPOINT_SOURCES: tuple[str, ...] = ("segment", "object-mean", "model")
+
 OPTIMIZERS: tuple[str, ...] = ("sgd", "adam")
 
 
@@ -79,9 +81,11 @@ class TrainConfig:
     # obj_id -> (num_keypoints, 3) mm: the network predicts a change of these keypoints, starting from them
     # (`keygnet train --start-from KP.json`); empty = from scratch, as the paper
     start_keypoints: dict[int, list] = field(default_factory=dict)
-    # score every segment with the mean keypoints of its object's segments in the (micro-)batch instead of its own
-    # (`--object-mean-keypoints`): the network cannot lower the loss by adapting its keypoints to one view
-    object_mean: bool = False
+    # which keypoints score a training segment (`--keypoints-from`): "segment" (the paper: the network's output on
+    # that segment), "object-mean" (the mean output over its object's segments in the (micro-)batch) or "model" (the
+    # network's output on its object's model cloud, the read-out's input): the last two leave the network no way to
+    # lower the loss by adapting its keypoints to one view
+    keypoints_from: str = "segment"
 
     @property
     def vote_type(self) -> str:
@@ -94,6 +98,8 @@ class TrainConfig:
             raise ConfigError(f"optim.name must be one of {', '.join(OPTIMIZERS)}, got {self.optim.name!r}")
         if self.readout not in READOUTS:
             raise ConfigError(f"readout must be one of {', '.join(READOUTS)}, got {self.readout!r}")
+        if self.keypoints_from not in KEYPOINT_SOURCES:
+            raise ConfigError(f"keypoints_from must be one of {', '.join(KEYPOINT_SOURCES)}, got {self.keypoints_from!r}")
         if self.bound not in ("sphere", "box", "none"):
             raise ConfigError(f"bound must be 'sphere', 'box' or 'none', got {self.bound!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.points < 8:

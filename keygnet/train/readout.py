@@ -129,8 +129,8 @@ def read_out_run(run_dir, mode: str = "segments", segments: SegmentSet | str | N
                  dataset_root=None, checkpoint: str = "best.pt", device: torch.device | str = "cpu"):
     """A trained run's keypoints read out again, by `mode`, from RUN/checkpoint -> KeypointSet.
 
-    The params are those of RUN/keypoints.json when it exists (else the checkpoint's essentials), with the read-out
-    fields replaced; dataset_root defaults to the checkpoint's dataset; "segments" needs `segments` (a cache or path).
+    The params are those of RUN/keypoints.json when it exists (fields it lacks taken from the checkpoint's config),
+    with the read-out fields replaced; dataset_root defaults to the checkpoint's dataset; "segments" needs `segments` (a cache or path).
     """
     from pathlib import Path
 
@@ -154,7 +154,7 @@ def read_out_run(run_dir, mode: str = "segments", segments: SegmentSet | str | N
                   seed=config.seed, device=device)
     kp_file = run_dir / "keypoints.json"
     fresh = keypoint_params(config, ro, state["best_epoch"], state["best_val"], len(state.get("history", [])))
-    params = dict(load_keypoints(kp_file).params) if kp_file.is_file() else fresh
+    params = {**fresh, **load_keypoints(kp_file).params} if kp_file.is_file() else fresh  # older files: fields added
     params.update({"readout": fresh["readout"], "readout_info": fresh["readout_info"], "checkpoint": checkpoint})
     return KeypointSet(ro.keypoints, method="keygnet", vote_type=config.vote_type, seed=config.seed,
                        dataset=str(Path(root).resolve()), params=params)

@@ -113,6 +113,9 @@ class SegmentTensors:
     K: torch.Tensor  # (S, 3, 3)
     half_sizes: torch.Tensor | None = None  # (S, 3) mm: half the model-box size of each segment's object
     floor: torch.Tensor | None = None  # (S,) mm: separation floor of each segment's object (None: no per-object floor)
+    # (O, M, 3) mm and (O, M, 3) rgb: each object's model cloud in frames row order (keypoints_from "model" only)
+    cloud_points: torch.Tensor | None = None
+    cloud_colors: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -129,6 +132,20 @@ def segment_tensors(seg: SegmentSet, frames: ObjectFrames, units: str, device: t
     floor = f([floors.get(int(o), 0.0) for o in seg.obj_ids]) if floors else None
     return SegmentTensors(f(seg.points), f(seg.colors), torch.as_tensor(rows, device=device), f(unit), f(diam),
                           f(seg.R_m2c), f(seg.t_m2c), f(seg.K), f(half), floor)
+
+
+def model_clouds(frames: ObjectFrames, load_model, points: int, seed: int,
+                 needed: set[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(O, points, 3) mm and (O, points, 3) rgb: the read-out's model cloud of every object in frames row order
+    (the same samples as `read_out` draws); objects outside `needed` (no segment) get zeros, never used."""
+    from .readout import model_cloud
+
+    pts = np.zeros((len(frames.obj_ids), points, 3), np.float32)
+    cols = np.zeros_like(pts)
+    for r, o in enumerate(frames.obj_ids):
+        if o in needed:
+            pts[r], cols[r] = model_cloud(load_model(o), points, seed)
+    return pts, cols
 
 
 def _generator(*key: int) -> torch.Generator:
@@ -201,13 +218,26 @@ def compute_loss(net: torch.nn.Module, core: KeyGNet, config: TrainConfig, data:
     pts, cols = _take(data, ids, noise_rows.point_index)
     lc = config.loss
     drop = noise_rows.dropout.to(pts.device) if train else None
-    kps = net(pts, cols if config.model.use_color else None, data.rows[ids], drop)
-    if config.object_mean:
-        kps = object_mean_keypoints(kps, data.rows[ids])
+    rows = data.rows[ids]
+    color = config.model.use_color
+    inputs, in_rows, to_segments = (pts, cols), rows, None
+    if config.keypoints_from == "model":
+        if data.cloud_points is None:
+            raise ConfigError("keypoints_from 'model' needs the objects' model clouds (segment_tensors + model_clouds)")
+        uniq, inv = torch.unique(rows, return_inverse=True)
+        first = torch.full((len(uniq),), len(rows), device=rows.device).scatter_reduce(
+            0, inv, torch.arange(len(rows), device=rows.device), "amin")
+        inputs, in_rows, to_segments = (data.cloud_points[uniq], data.cloud_colors[uniq]), uniq, inv
+        drop = drop[first] if drop is not None else None  # each object's cloud takes its first segment's noise row
+    kps = net(inputs[0], inputs[1] if color else None, in_rows, drop)
     input_pen = None
     if train and lc.gp_form == "input" and lc.gp_lambda > 0:
-        input_pen = input_gradient_penalty(lambda p, c: core.raw(p, c, drop), pts,
-                                           cols if config.model.use_color else None)
+        input_pen = input_gradient_penalty(lambda p, c: core.raw(p, c, drop), inputs[0], inputs[1] if color else None)
+    if to_segments is not None:
+        kps = kps[to_segments]
+        input_pen = input_pen[to_segments] if input_pen is not None else None
+    elif config.keypoints_from == "object-mean":
+        kps = object_mean_keypoints(kps, rows)
     needs_pose = lc.vote_type == "vector"
     terms = keygnet_loss(kps, pts, data.unit[ids], data.diameter[ids], lc, alpha, beta,
                          data.R[ids] if needs_pose else None, data.t[ids] if needs_pose else None,
@@ -280,7 +310,7 @@ def keypoint_params(config: TrainConfig, ro, best_epoch: int, best_val: float, e
             "preset": config.preset, "bound": config.bound, "bound_radius": config.bound_radius,
             "units": config.loss.units, "dispersion_weight": config.loss.dispersion_weight,
             "gp_form": config.loss.gp_form, "gp_lambda": config.loss.gp_lambda, "metric": config.loss.metric,
-            "readout_info": {str(k): v for k, v in ro.info.items()},
+            "keypoints_from": config.keypoints_from, "readout_info": {str(k): v for k, v in ro.info.items()},
             **({"separation_anchor": config.separation_anchor} if config.separation_anchor else {}),
             **({"start": "from the start keypoints of config.yaml"} if config.start_keypoints else {}),
             **({"separation_floors": {str(k): v for k, v in floors.items()}} if floors else {})}
@@ -360,6 +390,7 @@ def train(config: TrainConfig, segments: str | Path | SegmentSet, out_dir: str |
     if missing:
         raise DataError(ds.root, f"segments of objects {missing} but models_info.json has no such objects")
     frames = ObjectFrames.from_models_info(infos)
+    load_model = model_loader(root)
     if config.batch_size % d.world:
         raise ConfigError(f"batch_size {config.batch_size} must be divisible by the number of processes {d.world}")
 
@@ -371,6 +402,13 @@ def train(config: TrainConfig, segments: str | Path | SegmentSet, out_dir: str |
         raise ConfigError(f"separation_floors name objects {unknown} that models_info.json does not have")
     tr = segment_tensors(tr_seg, frames, units, dev, floors)
     va = segment_tensors(val_seg, frames, units, dev, floors) if len(val_seg) else None
+    if config.keypoints_from == "model":  # the read-out's clouds: training scores exactly what is read out
+        cp, cc = model_clouds(frames, load_model, config.readout_points or config.points, config.seed,
+                              set(seg.object_ids))
+        for part in (tr, va):
+            if part is not None:
+                part.cloud_points = torch.as_tensor(cp, device=dev)
+                part.cloud_colors = torch.as_tensor(cc, device=dev)
 
     core = _build(config, frames, dev)
     net: torch.nn.Module = core
@@ -472,7 +510,7 @@ def train(config: TrainConfig, segments: str | Path | SegmentSet, out_dir: str |
         src = best_path if best_path.is_file() else ckpt_path
         if src.is_file():
             core.load_state_dict(load_checkpoint(src, dev)["model"])
-        ro = read_out(core, config.readout, model_loader(root), ds.obj_ids, seg,
+        ro = read_out(core, config.readout, load_model, ds.obj_ids, seg,
                       points=config.readout_points or config.points, seed=config.seed, device=dev)
         kpset = KeypointSet(ro.keypoints, method="keygnet", vote_type=config.vote_type, seed=config.seed,
                             dataset=str(Path(root).resolve()),
