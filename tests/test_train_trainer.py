@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 
 import pytest
 import torch
@@ -313,3 +314,7 @@ def test_model_keypoints_score_every_segment_with_the_read_out(tiny, tmp_path):
         torch.testing.assert_close(terms.per_segment, ref.per_segment, rtol=1e-4, atol=1e-5)
     plain = train(tiny_config(epochs=1, readout_points=40), seg_path, tmp_path / "plain", progress=False)
     assert plain.history[0]["train_loss"] != run.history[0]["train_loss"]
+    official = tiny_config(epochs=1, keypoints_from="model", readout_points=40)
+    official.loss.gp_form = "input"  # the input-gradient penalty is taken on the clouds the network saw
+    pen = train(official, seg_path, tmp_path / "input_gp", progress=False)
+    assert pen.history[0]["train_penalty"] > 0 and math.isfinite(pen.history[0]["train_loss"])

@@ -222,13 +222,7 @@ def compute_loss(net: torch.nn.Module, core: KeyGNet, config: TrainConfig, data:
     color = config.model.use_color
     inputs, in_rows, to_segments = (pts, cols), rows, None
     if config.keypoints_from == "model":
-        if data.cloud_points is None:
-            raise ConfigError("keypoints_from 'model' needs the objects' model clouds (segment_tensors + model_clouds)")
-        uniq, inv = torch.unique(rows, return_inverse=True)
-        first = torch.full((len(uniq),), len(rows), device=rows.device).scatter_reduce(
-            0, inv, torch.arange(len(rows), device=rows.device), "amin")
-        inputs, in_rows, to_segments = (data.cloud_points[uniq], data.cloud_colors[uniq]), uniq, inv
-        drop = drop[first] if drop is not None else None  # each object's cloud takes its first segment's noise row
+        inputs, in_rows, to_segments, drop = _object_clouds(data, rows, drop)
     kps = net(inputs[0], inputs[1] if color else None, in_rows, drop)
     input_pen = None
     if train and lc.gp_form == "input" and lc.gp_lambda > 0:
@@ -245,6 +239,17 @@ def compute_loss(net: torch.nn.Module, core: KeyGNet, config: TrainConfig, data:
                          data.half_sizes[ids] if data.half_sizes is not None else None,
                          data.floor[ids] if data.floor is not None else None)
     return terms, kps
+
+
+def _object_clouds(data: SegmentTensors, rows: torch.Tensor, drop: torch.Tensor | None):
+    """((points, colours) of the U objects in rows (B,), their rows (U,), segment -> object index (B,), dropout (U, D)):
+    the model clouds to feed instead of the segments; each cloud takes its object's first segment's dropout row."""
+    if data.cloud_points is None or data.cloud_colors is None:
+        raise ConfigError("keypoints_from 'model' needs the objects' model clouds (segment_tensors + model_clouds)")
+    uniq, inv = torch.unique(rows, return_inverse=True)
+    first = torch.full((len(uniq),), len(rows), device=rows.device).scatter_reduce(
+        0, inv, torch.arange(len(rows), device=rows.device), "amin")
+    return (data.cloud_points[uniq], data.cloud_colors[uniq]), uniq, inv, None if drop is None else drop[first]
 
 
 def object_mean_keypoints(kps: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
