@@ -105,6 +105,26 @@ def test_resume_guards(tiny, tmp_path):
         train(other, seg, tmp_path / "run", progress=False, resume=True)
 
 
+def test_runs_written_with_the_old_object_mean_field_still_load_and_resume(tiny, tmp_path):
+    """Stop-10 runs store `object_mean: bool` (now keypoints_from): their checkpoints load, resume and read out."""
+    from keygnet.train.readout import read_out_run
+
+    _, seg = tiny
+    train(tiny_config(epochs=1), seg, tmp_path / "run", progress=False)
+    for name in ("checkpoint.pt", "best.pt"):  # rewrite as an old run: object_mean instead of keypoints_from
+        state = load_checkpoint(tmp_path / "run" / name)
+        del state["config"]["keypoints_from"]
+        state["config"]["object_mean"] = False
+        torch.save(state, tmp_path / "run" / name)
+    net, cfg = model_from_checkpoint(load_checkpoint(tmp_path / "run" / "checkpoint.pt"))
+    assert cfg.keypoints_from == "segment"
+    assert read_out_run(tmp_path / "run", "model").params["keypoints_from"] == "segment"
+    assert train(tiny_config(epochs=2), seg, tmp_path / "run", progress=False, resume=True).epochs_done == 2
+    assert config_from_dict({"object_mean": True, "preset": "cpu"}).keypoints_from == "object-mean"
+    with pytest.raises(ConfigError, match="contradicts"):
+        config_from_dict({"object_mean": True, "keypoints_from": "model"})
+
+
 def test_config_yaml_round_trip_presets_and_errors(tmp_path):
     cfg = preset("cpu")
     cfg.loss.dispersion_weight = 2.5

@@ -197,6 +197,13 @@ def _merge(obj: Any, values: Mapping[str, Any], where: str) -> Any:
 def config_from_dict(values: Mapping[str, Any], base: TrainConfig | None = None) -> TrainConfig:
     """A TrainConfig from nested values over `base` (default: the preset named in values, else `paper`)."""
     values = dict(values)
+    if "object_mean" in values:  # stop-10 runs: `object_mean: bool`, now keypoints_from "object-mean" / "segment"
+        legacy = values.pop("object_mean")
+        if legacy and values.get("keypoints_from", "object-mean") != "object-mean":
+            raise ConfigError("object_mean: true contradicts keypoints_from "
+                              f"{values['keypoints_from']!r} (object_mean is the old name of keypoints_from: object-mean)")
+        if legacy:
+            values["keypoints_from"] = "object-mean"
     if base is None:
         base = preset(str(values.get("preset", "paper")))
     cfg = _merge(copy.deepcopy(base), values, "config")

@@ -361,7 +361,11 @@ def model_from_checkpoint(state: dict, device: torch.device | str = "cpu") -> tu
 
 
 def _comparable(a: dict, b: dict) -> bool:
-    a, b = dict(a), dict(b)
+    """Whether two configs (dicts) describe the same run but for epochs (older field names read as today's)."""
+    try:
+        a, b = config_from_dict(a).to_dict(), config_from_dict(b).to_dict()
+    except ConfigError:
+        return False
     a.pop("epochs", None)
     b.pop("epochs", None)
     return a == b
