@@ -150,9 +150,11 @@ def vector_votes(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor,
     return d / torch.sqrt((d * d).sum(-1, keepdim=True) + _EPS)
 
 
-def _image_points(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-                  K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _image_points(points: torch.Tensor, keypoints: torch.Tensor, R: torch.Tensor | None, t: torch.Tensor | None,
+                  K: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
     """Pixels of the keypoints (B, K, 2) and of the points (B, N, 2) of segments posed by R, t and seen by K."""
+    if R is None or t is None or K is None:
+        raise ValueError("vector votes need the pose (R, t) and the intrinsics K of each segment")
     kp = _batched_keypoints(keypoints, points)
     p_cam = torch.einsum("bij,bnj->bni", R, points) + t[:, None, :]
     k_cam = torch.einsum("bij,bkj->bki", R, kp) + t[:, None, :]
@@ -222,8 +224,6 @@ def votes(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor, R: torc
     if vote_type == "offset":
         return offset_votes(points, keypoints, R)
     if vote_type == "vector":
-        if R is None or t is None or K is None:
-            raise ValueError("vector votes need the pose (R, t) and the intrinsics K of each segment")
         return vector_votes(points, keypoints, R, t, K)
     if vote_type == "vector3d":
         return vector3d_votes(points, keypoints)
@@ -236,8 +236,6 @@ def vote_statistic(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor
     if vote_type in ("radial", "offset"):
         return radial_votes(points, keypoints)
     if vote_type == "vector":
-        if R is None or t is None or K is None:
-            raise ValueError("vector votes need the pose (R, t) and the intrinsics K of each segment")
         return vector_spread(points, keypoints, R, t, K)
     if vote_type == "vector3d":
         return angular_spread(votes(vote_type, points, keypoints, R, t, K))
@@ -251,11 +249,7 @@ def vote_magnitude(vote_type: str, points: torch.Tensor, keypoints: torch.Tensor
     if vote_type in ("radial", "offset", "vector3d"):
         return radial_votes(points, keypoints)
     if vote_type == "vector":
-        if R is None or t is None or K is None:
-            raise ValueError("vector votes need the pose (R, t) and the intrinsics K of each segment")
-        kp = _batched_keypoints(keypoints, points)
-        p_uv = project_points(torch.einsum("bij,bnj->bni", R, points) + t[:, None, :], K)
-        k_uv = project_points(torch.einsum("bij,bkj->bki", R, kp) + t[:, None, :], K)
+        k_uv, p_uv = _image_points(points, keypoints, R, t, K)
         d = k_uv[:, :, None, :] - p_uv[:, None, :, :]
         return torch.sqrt((d * d).sum(-1) + _EPS)
     raise ValueError(f"unknown vote type {vote_type!r}; expected one of {', '.join(VOTE_TYPES)}")

@@ -83,8 +83,9 @@ def test_vote_statistic_per_type():
     assert v3.shape == (B, KP, N) and np.all((v3 >= 0) & (v3 <= np.pi))
     with pytest.raises(ValueError, match="unknown vote type"):
         vote_statistic("radius", tt(PTS), tt(KPS))
-    with pytest.raises(ValueError, match="pose"):
-        vote_statistic("vector", tt(PTS), tt(KPS))
+    for fn in (vote_statistic, votes, vote_magnitude):  # every vector entry point needs the pose and intrinsics
+        with pytest.raises(ValueError, match="pose"):
+            fn("vector", tt(PTS), tt(KPS))
 
 
 def test_votes_dispatch_shapes():
