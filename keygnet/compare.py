@@ -425,18 +425,20 @@ class KeyGNetFamily:
         return cls(m.group(1), m.group(2), m.group(4), bool(m.group(3)))
 
     @property
+    def _anchor_words(self) -> list[str]:
+        return [f"{'started from' if self.started else 'from'} {self.anchor}"] if self.anchor else []
+
+    @property
     def name(self) -> str:
-        base = "keygnet" + (f" ({self.readout} read-out)" if self.readout else "") + (
-            f" ({self.scored}-scored)" if self.scored else "")
-        return base + (f" {'started from' if self.started else 'from'} {self.anchor}" if self.anchor else "")
+        words = ["keygnet"] + ([f"({self.readout} read-out)"] if self.readout else []) + (
+            [f"({self.scored}-scored)"] if self.scored else [])
+        return " ".join(words + self._anchor_words)
 
     def set_name(self, weight: float) -> str:
         """The set name at a dispersion weight, e.g. "KeyGNet segments model-scored started from RCVPose w=0.3"."""
         words = ["KeyGNet"] + ([self.readout] if self.readout else []) + (
             [f"{self.scored}-scored"] if self.scored else [])
-        if self.anchor:
-            words.append(f"{'started from' if self.started else 'from'} {self.anchor}")
-        return " ".join(words) + f" w={weight_label(weight)}"
+        return " ".join(words + self._anchor_words + [f"w={weight_label(weight)}"])
 
 
 def keygnet_families(keygnet) -> dict[str, dict[float, KeypointSet]]:
