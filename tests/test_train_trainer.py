@@ -304,8 +304,8 @@ def test_model_keypoints_score_every_segment_with_the_read_out(tiny, tmp_path):
     from keygnet.bop.dataset import BopDataset
     from keygnet.segments import SegmentSet
     from keygnet.train.loss import keygnet_loss
-    from keygnet.train.readout import model_loader, read_out
-    from keygnet.train.trainer import (BatchNoise, ObjectFrames, compute_loss, model_clouds, segment_tensors)
+    from keygnet.train.readout import model_clouds, model_loader, read_out
+    from keygnet.train.trainer import BatchNoise, ObjectFrames, compute_loss, segment_tensors
 
     root, seg_path = tiny
     cfg = tiny_config(epochs=2, keypoints_from="model", readout_points=40)

@@ -42,6 +42,18 @@ def model_cloud(model, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return pts.astype(np.float32), np.clip(cols, 0, 1).astype(np.float32)
 
 
+def model_clouds(frames, load_model: Callable[[int], object], points: int, seed: int,
+                 needed: set[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(O, points, 3) mm and (O, points, 3) rgb: the model cloud of every object in frames (ObjectFrames) row order;
+    objects outside `needed` get zeros (never used). The one place the read-out's and the training's clouds come from."""
+    pts = np.zeros((len(frames.obj_ids), points, 3), np.float32)
+    cols = np.zeros_like(pts)
+    for r, o in enumerate(frames.obj_ids):
+        if o in needed:
+            pts[r], cols[r] = model_cloud(load_model(o), points, seed)
+    return pts, cols
+
+
 @torch.no_grad()
 def _apply(net: KeyGNet, points: np.ndarray, colors: np.ndarray, rows: np.ndarray, device: torch.device,
            batch: int = 16) -> np.ndarray:
@@ -66,10 +78,9 @@ def read_out(net: KeyGNet, mode: str, load_model: Callable[[int], object], obj_i
     ids = list(obj_ids if obj_ids is not None else net.frames.obj_ids)
     rows_of = {o: i for i, o in enumerate(net.frames.obj_ids)}
     try:
-        clouds = [model_cloud(load_model(o), points, seed) for o in ids]
-        pts = np.stack([c[0] for c in clouds])
-        cols = np.stack([c[1] for c in clouds])
         rows = np.array([rows_of[o] for o in ids], np.int64)
+        cloud_pts, cloud_cols = model_clouds(net.frames, load_model, points, seed, set(ids))
+        pts, cols = cloud_pts[rows], cloud_cols[rows]
         from_model = _apply(net, pts, cols, rows, device)
         kps = {o: from_model[i] for i, o in enumerate(ids)}
         info: dict[int, dict] = {o: {"source": "model"} for o in ids}

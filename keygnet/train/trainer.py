@@ -134,20 +134,6 @@ def segment_tensors(seg: SegmentSet, frames: ObjectFrames, units: str, device: t
                           f(seg.R_m2c), f(seg.t_m2c), f(seg.K), f(half), floor)
 
 
-def model_clouds(frames: ObjectFrames, load_model, points: int, seed: int,
-                 needed: set[int]) -> tuple[np.ndarray, np.ndarray]:
-    """(O, points, 3) mm and (O, points, 3) rgb: the read-out's model cloud of every object in frames row order
-    (the same samples as `read_out` draws); objects outside `needed` (no segment) get zeros, never used."""
-    from .readout import model_cloud
-
-    pts = np.zeros((len(frames.obj_ids), points, 3), np.float32)
-    cols = np.zeros_like(pts)
-    for r, o in enumerate(frames.obj_ids):
-        if o in needed:
-            pts[r], cols[r] = model_cloud(load_model(o), points, seed)
-    return pts, cols
-
-
 def _generator(*key: int) -> torch.Generator:
     """A CPU generator seeded by a tuple of integers (stable across runs and machines)."""
     h = 0x9E3779B97F4A7C15
@@ -245,7 +231,7 @@ def _object_clouds(data: SegmentTensors, rows: torch.Tensor, drop: torch.Tensor 
     """((points, colours) of the U objects in rows (B,), their rows (U,), segment -> object index (B,), dropout (U, D)):
     the model clouds to feed instead of the segments; each cloud takes its object's first segment's dropout row."""
     if data.cloud_points is None or data.cloud_colors is None:
-        raise ConfigError("keypoints_from 'model' needs the objects' model clouds (segment_tensors + model_clouds)")
+        raise ConfigError("keypoints_from 'model' needs the objects' model clouds (segment_tensors + readout.model_clouds)")
     uniq, inv = torch.unique(rows, return_inverse=True)
     first = torch.full((len(uniq),), len(rows), device=rows.device).scatter_reduce(
         0, inv, torch.arange(len(rows), device=rows.device), "amin")
@@ -381,7 +367,7 @@ def train(config: TrainConfig, segments: str | Path | SegmentSet, out_dir: str |
     """
     from ..bop.dataset import BopDataset
     from ..keypoints.io import KeypointSet, save_keypoints
-    from .readout import model_loader, read_out
+    from .readout import model_clouds, model_loader, read_out
 
     config.validate()
     d = init_distributed(device or "auto")
