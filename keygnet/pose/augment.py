@@ -53,12 +53,28 @@ def point_subsets(rng: np.random.Generator, batch: int, n: int, p: int) -> np.nd
     return np.argpartition(rng.random((batch, n)), p, axis=1)[:, :p]
 
 
-def sample_augmentation(rng: np.random.Generator, batch: int, roll_deg: float, color_jitter: float
-                        ) -> dict[str, np.ndarray]:
-    """Per-sample augmentation parameters: roll angle (rad), colour gain (3,), brightness offset; float32."""
+def random_rotations(rng: np.random.Generator, batch: int, scale_deg: float) -> np.ndarray:
+    """Rotations (batch, 3, 3) float64 about uniformly random axes by angles |N(0, scale_deg)| (clipped to 180°)."""
+    axis = rng.normal(size=(batch, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True).clip(1e-12)
+    angle = np.radians(np.minimum(np.abs(rng.normal(0.0, scale_deg, batch)), 180.0))
+    k = np.zeros((batch, 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k -= k.transpose(0, 2, 1)
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3)[None] + s * k + (1 - c) * (k @ k)  # Rodrigues
+
+
+def sample_augmentation(rng: np.random.Generator, batch: int, roll_deg: float, color_jitter: float,
+                        pose_noise_deg: float | None = None) -> dict[str, np.ndarray]:
+    """Per-sample augmentation parameters: roll angle (rad), colour gain (3,), brightness offset; float32; with
+    pose_noise_deg (a refiner's training), "hypothesis": object-frame rotations (B, 3, 3) that perturb the GT
+    rotation (`random_rotations`)."""
     out = {"roll": np.radians(rng.uniform(-roll_deg, roll_deg, batch)).astype(np.float32) if roll_deg > 0
            else np.zeros(batch, np.float32)}
     if color_jitter > 0:
         out["gain"] = (1.0 + rng.uniform(-color_jitter, color_jitter, (batch, 3))).astype(np.float32)
         out["offset"] = rng.uniform(-color_jitter / 2, color_jitter / 2, batch).astype(np.float32)
+    if pose_noise_deg is not None:
+        out["hypothesis"] = random_rotations(rng, batch, pose_noise_deg).astype(np.float32)
     return out

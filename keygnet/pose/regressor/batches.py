@@ -10,8 +10,8 @@ import numpy as np
 import torch
 
 from ...segments import SegmentSet
-from ..augment import jitter_colors, point_subsets, roll_about_optical_axis, sample_augmentation
-from ..vote_targets import gt_keypoints_camera, gt_votes_torch, segment_points_camera
+from ..augment import jitter_colors, point_subsets, roll_about_optical_axis, roll_matrices, sample_augmentation
+from ..vote_targets import gt_keypoints_camera, gt_rotations, gt_votes_torch, segment_points_camera
 from .config import RegressorConfig
 from .features import Inputs, network_inputs, segment_normals
 from .network import PointVoteNet
@@ -27,6 +27,7 @@ class TrainingData:
     K: torch.Tensor  # (S, 3, 3)
     obj_index: torch.Tensor  # (S,)
     normals: torch.Tensor | None = None  # (S, N, 4) normal + curvature, camera frame
+    rotations: torch.Tensor | None = None  # (S, 3, 3) GT model -> camera rotations (frame "pose" only)
 
 
 class Batch(NamedTuple):
@@ -46,15 +47,26 @@ def prepare_data(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], obj_
     f = lambda a: torch.as_tensor(np.asarray(a, np.float32), device=device)  # noqa: E731
     pts = f(segment_points_camera(segments))
     nrm = segment_normals(pts, config.normal_k) if config.use_normals else None
+    rot = f(gt_rotations(segments)) if config.frame == "pose" else None
     return TrainingData(pts, f(segments.colors), f(gt_keypoints_camera(segments, keypoints)), f(segments.K),
-                        torch.as_tensor(idx, device=device), nrm)
+                        torch.as_tensor(idx, device=device), nrm, rot)
 
 
 def make_batch(data: TrainingData, rows: np.ndarray, cols: np.ndarray | None, config: RegressorConfig,
                aug: Mapping[str, np.ndarray] | None = None) -> Batch:
-    """Inputs, GT votes (B, K, P[, D]) and object index (B,) of segments `rows`, points `cols` (B, P), augmented."""
+    """Inputs, GT votes (B, K, P[, D]) and object index (B,) of segments `rows`, points `cols` (B, P), augmented.
+
+    Frame "pose": the hypothesis is the GT rotation (rolled with the segment) times aug["hypothesis"] (B, 3, 3), an
+    object-frame perturbation; without it the GT rotation itself."""
     dev = data.points.device
     r = torch.as_tensor(rows, device=dev)
+    hyp = None
+    if config.frame == "pose":
+        if data.rotations is None:
+            raise ValueError("frame 'pose': the training data hold no GT rotations (prepare_data with this config)")
+        hyp = data.rotations[r]
+        if aug is not None and "hypothesis" in aug:
+            hyp = hyp @ torch.as_tensor(aug["hypothesis"], device=dev, dtype=hyp.dtype)
     nrm = None
     if cols is None:
         pts, col = data.points[r], data.colors[r]
@@ -73,11 +85,18 @@ def make_batch(data: TrainingData, rows: np.ndarray, cols: np.ndarray | None, co
                 n3, _ = roll_about_optical_axis(nrm[..., :3], kp[:, :0], roll)
                 nrm = torch.cat([n3, nrm[..., 3:]], -1)
             pts, kp = roll_about_optical_axis(pts, kp, roll)
+            if hyp is not None:
+                hyp = roll_matrices(roll.to(hyp.dtype)) @ hyp
         if "gain" in aug:
             col = jitter_colors(col, torch.as_tensor(aug["gain"], device=dev), torch.as_tensor(aug["offset"], device=dev))
     with torch.no_grad():
         v = gt_votes_torch(config.scheme, pts, kp, data.K[r])
-    return Batch(network_inputs(pts, col, config, nrm), v, data.obj_index[r])
+    return Batch(network_inputs(pts, col, config, nrm, hyp), v, data.obj_index[r])
+
+
+def pose_noise(config: RegressorConfig) -> float | None:
+    """The hypothesis noise (degrees) to sample for a refiner (frame "pose"); None for the other frames."""
+    return config.pose_noise_deg if config.frame == "pose" else None
 
 
 @torch.no_grad()
@@ -98,7 +117,7 @@ def fit_target_stats(net: PointVoteNet, data: TrainingData, config: RegressorCon
         if rows.size == 0:
             continue
         cols = point_subsets(rng, len(rows), N, min(points, N))
-        aug = sample_augmentation(rng, len(rows), config.augment_roll_deg, 0.0)
+        aug = sample_augmentation(rng, len(rows), config.augment_roll_deg, 0.0, pose_noise(config))
         inp, v, _ = make_batch(data, rows, cols, config, aug)
         y = net.raw_targets(v, inp).reshape(-1, K, D)
         mean = y.mean(0)  # (K, D)

@@ -15,7 +15,7 @@ NORMS = ("batch", "layer", "none")
 LOSSES = ("l1", "smooth_l1", "l2")
 SCHEDULES = ("onecycle", "cosine", "step", "constant")
 TARGET_NORMS = ("keypoint", "scale")
-FRAMES = ("camera", "normal", "pca")
+FRAMES = ("camera", "normal", "pca", "pose")
 #: config keys that do not change what a run computes (beyond float rounding): ignored by the resume check
 RUNTIME_KEYS = ("device", "num_threads", "max_time_s")
 
@@ -41,6 +41,7 @@ _RANGES: tuple[tuple[str, float | None, float | None, bool, bool], ...] = (
     ("grad_clip", 0.0, None, False, False),
     ("augment_roll_deg", 0.0, 180.0, False, False),
     ("color_jitter", 0.0, 1.0, False, True),
+    ("pose_noise_deg", 0.0, 180.0, False, False),
     ("num_threads", 0, None, False, False),
     ("max_time_s", 0.0, None, True, False),
 )
@@ -82,7 +83,10 @@ class RegressorConfig:
     use_centroid: bool = True  # the segment centroid's ray and depth enter the global feature
     use_normals: bool = True  # per-point surface normal (towards the camera) and curvature from the segment's kNN
     normal_k: int = 16  # neighbours for the normals (computed once per segment, on all its points)
-    frame: str = "camera"  # camera | normal | pca: the frame the network sees the segment and predicts votes in
+    # camera | normal | pca | pose: the frame the network sees the segment and predicts votes in; "pose": the axes of a
+    # pose hypothesis (a refiner: trained on GT rotations perturbed by pose_noise_deg, run on a first estimate's pose)
+    frame: str = "camera"
+    pose_noise_deg: float = 20.0  # frame "pose": rotation noise of the training hypotheses (angle scale, degrees)
     target_norm: str = "keypoint"  # keypoint: per object and keypoint mean/std; scale: mean / scale_mm
     offset_residual: bool = True  # offset: predict k - c, vote = that - (p - c)
     loss: str = "l1"  # l1 | smooth_l1 | l2

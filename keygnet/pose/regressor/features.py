@@ -86,14 +86,20 @@ def segment_normals(points: torch.Tensor, k: int = 16, chunk: int = 256) -> torc
 
 
 def network_inputs(points_cam: torch.Tensor, colors: torch.Tensor, config: RegressorConfig,
-                   normals: torch.Tensor | None = None) -> Inputs:
-    """Inputs from camera-frame points (B, N, 3) mm, colours (B, N, 3) in [0, 1] and (use_normals) the
-    `segment_normals` (B, N, 4) of the same points."""
+                   normals: torch.Tensor | None = None, frame: torch.Tensor | None = None) -> Inputs:
+    """Inputs from camera-frame points (B, N, 3) mm, colours (B, N, 3) in [0, 1], (use_normals) the
+    `segment_normals` (B, N, 4) of the same points and (config.frame "pose") the hypothesis frames (B, 3, 3): the
+    columns are a pose hypothesis' object axes in camera coordinates (its rotation matrix)."""
     centre = points_cam.mean(1, keepdim=True)
     rel = points_cam - centre
     if config.use_normals and normals is None:
         raise ValueError("use_normals: pass the segment normals (segment_normals)")
-    F_ = segment_frames(rel, normals, config.frame)
+    if config.frame == "pose":
+        if frame is None or frame.shape != (points_cam.shape[0], 3, 3):
+            raise ValueError("frame 'pose': pass the hypothesis rotations (B, 3, 3)")
+        F_ = frame.to(points_cam.dtype)
+    else:
+        F_ = segment_frames(rel, normals, config.frame)
     parts = [(rel @ F_) / config.scale_mm]  # the points in the segment frame
     if config.use_color:
         parts.append(colors)
@@ -106,7 +112,7 @@ def network_inputs(points_cam: torch.Tensor, colors: torch.Tensor, config: Regre
     glob = [c[:, :2] / cz, cz / 1000.0]
     if config.frame != "camera":
         glob.append(F_[:, :, 2])  # the frame's tilt (its normal axis in the camera frame)
-    rot2 = image_rotations(F_) if config.frame == "pca" else \
+    rot2 = image_rotations(F_) if config.frame in ("pca", "pose") else \
         torch.eye(2, dtype=rel.dtype, device=rel.device).expand(rel.shape[0], 2, 2)
     return Inputs(torch.cat(parts, -1), rel, torch.cat(glob, -1), F_, rot2)
 

@@ -64,13 +64,19 @@ class VoteRegressor:
 
     @torch.no_grad()
     def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray] | None = None,
-                batch_size: int = 32) -> np.ndarray:
+                batch_size: int = 32, frames: np.ndarray | None = None) -> np.ndarray:
         """Votes (S, K, N[, D]) in mm / unit vectors for every point of every segment (camera frame).
 
         Each segment's points are split into chunks of train_points (the training density; the last chunk padded
         by repeats), in a per-segment seeded order, so a segment gets the same votes in any subset or order.
+        frames (S, 3, 3): a refiner's (config.frame "pose") pose hypotheses, the rotations model -> camera of a first
+        estimate; required for it, refused otherwise.
         """
         c = self.config
+        if (c.frame == "pose") != (frames is not None):
+            raise ValueError("a refiner (frame 'pose') needs the pose hypotheses `frames`; other regressors take none")
+        if frames is not None and np.shape(frames) != (len(segments), 3, 3):
+            raise ValueError(f"frames must be (S, 3, 3) = ({len(segments)}, 3, 3); got {np.shape(frames)}")
         if keypoints is not None and len(segments):
             kk = stack_keypoints(keypoints, segments.obj_ids).shape[1]
             if kk != c.num_keypoints:
@@ -101,7 +107,9 @@ class VoteRegressor:
                 nrm = None if nrm_all is None else \
                     torch.as_tensor(nrm_all[r[:, None, None], cols].reshape(-1, P, 4), device=dev)
                 obj = torch.full((pts.shape[0],), oi, dtype=torch.long, device=dev)
-                inp = network_inputs(pts, col, c, nrm)
+                hyp = None if frames is None else \
+                    torch.as_tensor(np.repeat(np.asarray(frames, np.float32)[r], chunks, 0), device=dev)
+                inp = network_inputs(pts, col, c, nrm, hyp)
                 with autocast(c, dev):
                     o = net(inp.x, obj, inp.centroid)
                 v = net.decode(o.float(), obj, inp).cpu().numpy()

@@ -19,7 +19,8 @@ from ...segments import SegmentSet
 from ..augment import point_subsets, sample_augmentation
 from ..schemes import Scheme, get_scheme
 from ..vote_targets import gt_keypoints_camera, segment_points_camera, stack_keypoints
-from .batches import TrainingData, fit_target_stats, make_batch, prepare_data
+from ..augment import random_rotations
+from .batches import TrainingData, fit_target_stats, make_batch, pose_noise, prepare_data
 from .config import RegressorConfig
 from .inference import VoteRegressor
 from .network import PointVoteNet, autocast, vote_error, vote_loss
@@ -76,11 +77,15 @@ def _evaluate(net: PointVoteNet, data: TrainingData, config: RegressorConfig,
     losses, errs, n = 0.0, 0.0, 0
     S = data.points.shape[0]
     P = min(config.train_points, data.points.shape[1])
+    # a refiner is validated on hypotheses perturbed as in training, the same ones at every epoch
+    hyp = None if pose_noise(config) is None else \
+        random_rotations(np.random.default_rng([config.seed, 104729]), S, config.pose_noise_deg).astype(np.float32)
     with torch.no_grad():
         for b in range(0, S, batch_size):
             rows = np.arange(b, min(S, b + batch_size))
             cols = np.tile(np.arange(P), (len(rows), 1))
-            inp, v, oi = make_batch(data, rows, cols, config)
+            aug = None if hyp is None else {"roll": np.zeros(len(rows), np.float32), "hypothesis": hyp[rows]}
+            inp, v, oi = make_batch(data, rows, cols, config, aug)
             with autocast(config, data.points.device):
                 pred = net(inp.x, oi, inp.centroid).float()
             losses += float(vote_loss(pred, net.encode(v, oi, inp), config)) * len(rows)
@@ -137,7 +142,7 @@ def _train_one(name: str, train: TrainingData, val: TrainingData | None, num_obj
                 break
             rows = order[b * B:(b + 1) * B]
             cols = point_subsets(rng, len(rows), N, P)
-            aug = sample_augmentation(rng, len(rows), config.augment_roll_deg, config.color_jitter)
+            aug = sample_augmentation(rng, len(rows), config.augment_roll_deg, config.color_jitter, pose_noise(config))
             lr = config.lr * lr_factor(config, step, total_steps, epoch)
             for g in opt.param_groups:
                 g["lr"] = lr
