@@ -34,7 +34,7 @@ def test_tiny_rows_tables_and_plots(tiny_run):
     # every scheme x keypoint set x mode has a pooled row and one row per object
     for scheme in ("radial", "offset", "vector"):
         heur = get_scheme(scheme).heuristic
-        for kp in (heur, "keygnet", "keygnet-shared", "optimize"):
+        for kp in (heur, "keygnet", "keygnet-shared", "keygnet-tight", "optimize"):
             pooled = [r for r in synth if (r["scheme"], r["keypoints"], r["mode"], r["obj_id"]) ==
                       (scheme, kp, "oracle", "all")]
             assert len(pooled) == 1, (scheme, kp)
@@ -42,9 +42,14 @@ def test_tiny_rows_tables_and_plots(tiny_run):
         for kp in (heur, "keygnet"):
             for mode in ("siso", "mimo"):
                 sel = [r for r in synth if (r["scheme"], r["keypoints"], r["mode"]) == (scheme, kp, mode)]
-                assert sorted(str(r["obj_id"]) for r in sel) == sorted(["all", *map(str, objs)]), (scheme, kp, mode)
+                assert sorted(str(r["obj_id"]) for r in sel) == sorted(["all", "all_nosym", *map(str, objs)]), \
+                    (scheme, kp, mode)
                 pooled = next(r for r in sel if r["obj_id"] == "all")
                 assert pooled["train_s"] > 0 and pooled["steps"] > 0
+                # pooled over the preset's two training seeds, with an interval that holds the estimate
+                assert pooled["seeds"] == [0, 1] and pooled["design"] == "paired"
+                lo, hi = pooled["add_s_ci95"]
+                assert 0.0 <= lo <= pooled["add_s"] <= hi <= 1.0
     for r in rows:
         for k in REQUIRED:
             assert k in r, k
@@ -66,8 +71,33 @@ def test_tiny_rows_tables_and_plots(tiny_run):
     for scheme in ("radial", "offset", "vector"):
         for kp in (get_scheme(scheme).heuristic, "keygnet", "keygnet-shared", "optimize"):
             assert (out / "keypoints" / f"{scheme}_{kp}.json").is_file()
-    # a BOP CSV per unit
-    assert len(list((out / "estimates").glob("synth__*.csv"))) == 24
+    # a BOP CSV per unit: 15 oracle units; 12 paired network units x 2 seeds; offset MIMO's 2 sets confirmed by
+    # dedicated networks x 2 seeds
+    assert len(list((out / "estimates").glob("synth__*.csv"))) == 15 + 24 + 4
+    # one paired network per scheme, mode and seed votes for both sets; the confirming ones are dedicated
+    nets = sorted(p.name for p in (out / "nets").iterdir())
+    assert "synth__offset__paired__mimo__paired__t1" in nets and "synth__offset__fps__mimo__confirm__t0" in nets
+    assert len([n for n in nets if not n.endswith("__refiner")]) == 3 * 2 * 2 + 2 * 2
+    # every vote network has its refiner; the rows keep the first network's ADD(S)
+    assert sorted(n for n in nets if n.endswith("__refiner")) == sorted(f"{n}__refiner" for n in nets
+                                                                          if not n.endswith("__refiner"))
+    assert all(0.0 <= r["add_s_stage1"] <= 1.0 for r in synth if r["mode"] != "oracle" and r["obj_id"] == "all")
+    ded = [r for r in synth if r["keypoints"] == "fps/dedicated" and r["obj_id"] == "all"]
+    assert len(ded) == 1 and ded[0]["mode"] == "mimo" and ded[0]["design"] == "confirm"
+    # contrasts: every learned net set against the heuristic, paired over instances and seeds; its difference is
+    # the difference of the pooled rows (the same instances and seeds on both sides)
+    con = json.loads((out / "contrasts.json").read_text())
+    idx = {(r.get("test"), r["scheme"], r["keypoints"], r["mode"], str(r["obj_id"])): r for r in rows}
+    for c in con:
+        assert set(c) >= {"scheme", "mode", "a", "b", "test", "obj_id", "diff", "ci95"}
+        assert c["ci95"][0] <= c["diff"] <= c["ci95"][1]
+        if c["obj_id"] == "all":
+            want = idx[(c["test"], c["scheme"], c["b"], c["mode"], "all")]["add_s"] - \
+                idx[(c["test"], c["scheme"], c["a"], c["mode"], "all")]["add_s"]
+            assert c["diff"] == pytest.approx(want, abs=1e-9)
+    assert {(c["scheme"], c["mode"], c["a"], c["b"]) for c in con if c["test"] == "synth" and c["obj_id"] == "all"} \
+        >= {("offset", "mimo", "fps", "keygnet"), ("radial", "siso", "bbox", "keygnet"),
+            ("offset", "mimo", "fps/dedicated", "keygnet/dedicated")}
 
 
 @pytest.mark.slow
@@ -78,9 +108,9 @@ def test_tiny_resumes_without_retraining(tiny_run):
     kps = {p: p.stat().st_mtime_ns for p in (out / "keypoints").glob("*.json")}
     assert ckpts and kps
     # a run killed after training but before scoring one unit: that unit is scored again, nothing retrains
-    (out / "units" / "synth__offset__fps__mimo.json").unlink()
+    (out / "units" / "synth__offset__fps__mimo__paired__t1.json").unlink()
     res = run_bench(out, get_preset("tiny"), progress=False)
-    assert res.computed == ["synth__offset__fps__mimo"]
+    assert res.computed == ["synth__offset__fps__mimo__paired__t1"]
     assert res.trained == []
     assert {p: p.stat().st_mtime_ns for p in ckpts} == ckpts
     assert {p: p.stat().st_mtime_ns for p in kps} == kps
@@ -130,6 +160,12 @@ def test_report_tables_layout():
 def test_presets():
     assert get_preset("small").data.seed == 0 and get_preset("small", seed=3).data.seed == 3
     assert get_preset("tiny", schemes=("vector", "radial")).schemes == ("radial", "vector")
+    assert get_preset("small", train_seeds=(0, 1, 2)).seeds == (0, 1, 2)
+    assert get_preset("verdict").seeds == (0, 1, 2)
+    with pytest.raises(ConfigError, match="seeds"):
+        get_preset("small").with_overrides(seeds=(1, 1))
+    with pytest.raises(ConfigError, match="net_sets"):
+        get_preset("small").with_overrides(net_sets=("heuristic", "nope"))
     with pytest.raises(ConfigError):
         get_preset("huge")
     with pytest.raises(ConfigError):

@@ -205,6 +205,7 @@ CASES = {
                               "--export", "foo"], ["'foo'"]),
     # bench, demo
     "bench-unwritable": (["bench", "--preset", "tiny", "--out", "{a_file}/b", "--quiet"], ["not a folder"]),
+    "bench-seeds": (["bench", "--preset", "tiny", "--out", "{out}/b", "--seeds", "0", "--quiet"], ["--seeds"]),
     "demo-unwritable": (["demo", "--out", "{a_file}/d"], ["not a folder"]),
 }
 

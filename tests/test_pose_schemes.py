@@ -204,3 +204,28 @@ def test_a_fourth_scheme_has_a_bench_target_error_without_a_preset_entry(toy_sch
     assert tiny.target_error_of(toy_scheme.name) == toy_scheme.target_error
     assert tiny.target_error_of("radial") == tiny.target_error["radial"] == get_scheme("radial").target_error
     assert tiny.with_overrides(target_error={toy_scheme.name: 7.5}).target_error_of(toy_scheme.name) == 7.5
+
+
+@pytest.mark.parametrize("scheme", ["radial", "offset", "vector"])
+def test_vote_error_parts_common_vs_independent_errors(scheme):
+    """An error common to every voter is all shared; independent errors are shared ~ 1/sqrt(N)."""
+    sch = get_scheme(scheme)
+    rng = np.random.default_rng(0)
+    S, K, N = 6, 3, 400
+    if scheme == "vector":
+        ang = rng.uniform(-np.pi, np.pi, (S, K, N))
+        gt = np.stack([np.cos(ang), np.sin(ang)], -1)
+        for d, want in ((np.full((S, K, N), 0.1), 1.0), (rng.normal(0, 0.1, (S, K, N)), 1 / np.sqrt(N))):
+            pred = np.stack([np.cos(ang + d), np.sin(ang + d)], -1)
+            parts = sch.vote_error_parts(pred, gt)
+            assert parts.total == pytest.approx(sch.vote_error(pred, gt))
+            assert parts.shared / parts.total == pytest.approx(want, rel=0.3 if want < 1 else 1e-6)
+        return
+    shape = (S, K, N) if scheme == "radial" else (S, K, N, 3)
+    gt = rng.normal(0, 50, shape)
+    common = np.broadcast_to(rng.normal(0, 5, shape[:2] + (1,) + shape[3:]), shape)
+    parts = sch.vote_error_parts(gt + common, gt)
+    assert parts.shared == pytest.approx(parts.total) and parts.total == pytest.approx(sch.vote_error(gt + common, gt))
+    noisy = gt + rng.normal(0, 5, shape)
+    parts = sch.vote_error_parts(noisy, gt)
+    assert parts.shared < 3 * parts.total / np.sqrt(N)

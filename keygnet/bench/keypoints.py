@@ -3,6 +3,8 @@
 - heuristic: the anchor's own (RCVPose: 3 of its x2 bbox corners, `layout="rcvpose"`; PVNet / PVN3D: 8 FPS);
 - keygnet: KeyGNet (keygnet.train) trained for the scheme's vote type, read out per object on the full model;
 - keygnet-shared: the same network's single shared set (read-out "shared"; the paper's one set for all objects);
+- keygnet-tight: KeyGNet trained the same way with the tighter bound of `BenchPreset.keygnet_tight` (bound_radius 0.6:
+  keypoints within 0.6 half-diagonals of the box centre instead of 2), read out per object;
 - optimize: the KeyGNet loss minimised directly over each object's keypoints (keygnet.optimize).
 
 The anchor's centre (PVNet, PVN3D) is added later (`keygnet.pose.vote_targets.scheme_keypoints`), not stored here.
@@ -37,14 +39,17 @@ def _per_object_subset(seg: SegmentSet, n: int, seed: int) -> SegmentSet:
     return seg.subset(np.sort(np.concatenate(keep)))
 
 
-def keygnet_config(preset: BenchPreset, vote: str, k: int):
-    """The KeyGNet TrainConfig of a preset: the training preset `keygnet_base` with the benchmark's overrides."""
+def keygnet_config(preset: BenchPreset, vote: str, k: int, tight: bool = False):
+    """The KeyGNet TrainConfig of a preset: the training preset `keygnet_base` with the benchmark's overrides (and,
+    tight, the `keygnet_tight` overrides on top)."""
     from ..model.dgcnn import DGCNNConfig
     from ..train.config import ScheduleConfig, preset as train_preset
     from ..train.loss import LossConfig
 
     base = train_preset(preset.keygnet_base)
     over = dict(preset.keygnet)
+    if tight:
+        over.update(preset.keygnet_tight)
     epochs = int(over.get("epochs", base.epochs))
     model = replace(base.model, **preset.keygnet_model) if preset.keygnet_model else base.model
     assert isinstance(model, DGCNNConfig)
@@ -54,15 +59,17 @@ def keygnet_config(preset: BenchPreset, vote: str, k: int):
                    schedule=ScheduleConfig(swap_epoch=swap), seed=preset.data.seed, **over).validate()
 
 
-def _train_keygnet(out: Path, ds, train: SegmentSet, preset: BenchPreset, scheme: str, progress: bool) -> Path:
-    """Train (or resume) KeyGNet for the scheme's vote type; returns the run directory (best.pt / checkpoint.pt)."""
+def _train_keygnet(out: Path, ds, train: SegmentSet, preset: BenchPreset, scheme: str, progress: bool,
+                   tight: bool = False) -> Path:
+    """Train (or resume) KeyGNet for the scheme's vote type; returns the run directory (best.pt / checkpoint.pt):
+    DIR/keygnet/<scheme> (DIR/keygnet/<scheme>-tight with the tighter bound)."""
     from ..train.trainer import train as train_keygnet
 
-    run = out / "keygnet" / scheme
+    run = out / "keygnet" / (f"{scheme}-tight" if tight else scheme)
     sch = get_scheme(scheme)
     if sch.vote_type is None:
         raise ConfigError(f"voting scheme {scheme!r} names no KeyGNet vote type: its keypoints cannot be learned")
-    cfg = keygnet_config(preset, sch.vote_type, sch.num_keypoints)
+    cfg = keygnet_config(preset, sch.vote_type, sch.num_keypoints, tight)
     sub = _per_object_subset(train, preset.keygnet_segments, preset.data.seed)
     dev = "cpu" if preset.device == "cpu" else preset.device
     train_keygnet(cfg, sub, run, dataset_root=ds.root, resume=True, device=dev, progress=progress,
@@ -94,8 +101,9 @@ def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, p
     out = Path(out)
     kdir = out / "keypoints"
     kdir.mkdir(parents=True, exist_ok=True)
-    kinds = sorted(set(preset.oracle_sets) | set(preset.net_sets), key=lambda k: ("heuristic", "keygnet",
-                                                                                 "keygnet-shared", "optimize").index(k))
+    from .presets import SET_KINDS
+
+    kinds = sorted(set(preset.oracle_sets) | set(preset.net_sets), key=SET_KINDS.index)
     obj_ids = train.object_ids
     seed = preset.data.seed
     sets: dict[tuple[str, str], dict[int, np.ndarray]] = {}
@@ -117,9 +125,9 @@ def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, p
                 else:
                     raise ConfigError(f"scheme {scheme!r}: the benchmark knows the heuristics bbox and fps, "
                                       f"not {sch.heuristic!r}")
-            elif kind in ("keygnet", "keygnet-shared"):
-                run = _train_keygnet(out, ds, train, preset, scheme, progress)
-                if kind == "keygnet":
+            elif kind in ("keygnet", "keygnet-shared", "keygnet-tight"):
+                run = _train_keygnet(out, ds, train, preset, scheme, progress, tight=kind == "keygnet-tight")
+                if kind in ("keygnet", "keygnet-tight"):
                     kp = load_keypoints(run / "keypoints.json")
                     kp = KeypointSet({o: kp.keypoints[o] for o in obj_ids}, "keygnet", sch.vote_type, seed,
                                      str(ds.root), dict(kp.params))

@@ -13,8 +13,9 @@ from .data import DataConfig
 #: the schemes a preset runs by default: every scheme registered when the benchmark is imported (keygnet.pose.schemes;
 #: each says its anchor's keypoint count and heuristic, `Scheme.num_keypoints` / `Scheme.heuristic`)
 SCHEMES: tuple[str, ...] = tuple(REGISTRY)
-#: keypoint-set kinds: the anchor's heuristic, KeyGNet per object, KeyGNet's single shared set, direct optimisation
-SET_KINDS: tuple[str, ...] = ("heuristic", "keygnet", "keygnet-shared", "optimize")
+#: keypoint-set kinds: the anchor's heuristic, KeyGNet per object, KeyGNet's single shared set, KeyGNet with the
+#: tighter bound (`keygnet_tight` overrides, bound_radius 0.6), direct optimisation
+SET_KINDS: tuple[str, ...] = ("heuristic", "keygnet", "keygnet-shared", "keygnet-tight", "optimize")
 MODES: tuple[str, ...] = ("siso", "mimo")
 
 
@@ -27,6 +28,18 @@ class BenchPreset:
     schemes: tuple[str, ...] = SCHEMES
     oracle_sets: tuple[str, ...] = SET_KINDS  # keypoint sets scored with oracle votes
     net_sets: tuple[str, ...] = ("heuristic", "keygnet")  # keypoint sets with trained vote networks
+    # training seeds of the vote networks (initialisation, batch order, augmentation); the data, the keypoint sets and
+    # the oracle keep the data seed (`data.seed`). Network units run once per training seed.
+    seeds: tuple[int, ...] = (0,)
+    # paired design: one network per (scheme, mode, training seed) predicts the votes of every set in net_sets at once
+    # (same features, same training: a paired comparison); False trains a dedicated network per set
+    paired: bool = True
+    # (scheme, mode) pairs whose net_sets also get dedicated networks (one per set and seed) with the regressor
+    # overrides of `confirm_regressor` (a constant lr), scored in their own rows (keypoints "<set>/dedicated",
+    # design "confirm"): they confirm the paired contrast and measure the time to a fixed validation error with a
+    # schedule that does not depend on the total step count
+    confirm: tuple[tuple[str, str], ...] = ()
+    confirm_regressor: dict[str, Any] = field(default_factory=lambda: {"lr_schedule": "constant", "lr": 1e-3})
     modes: tuple[str, ...] = MODES
     # KeyGNet (keygnet.train): TrainConfig fields over the training preset `keygnet_base` (cpu | paper); trained on
     # at most `keygnet_segments` segments per object
@@ -34,10 +47,17 @@ class BenchPreset:
     keygnet: dict[str, Any] = field(default_factory=dict)
     keygnet_model: dict[str, Any] = field(default_factory=dict)  # DGCNNConfig overrides
     keygnet_segments: int = 60
+    # the `keygnet-tight` set: the same KeyGNet training with these TrainConfig overrides on top
+    keygnet_tight: dict[str, Any] = field(default_factory=lambda: {"bound_radius": 0.6})
     # direct optimisation (keygnet.optimize.OptimizeConfig fields)
     optimize: dict[str, Any] = field(default_factory=dict)
     # vote regressor (keygnet.pose.regressor.RegressorConfig fields); `epochs` passes over each network's own data
     regressor: dict[str, Any] = field(default_factory=dict)
+    # a refiner network per vote network (keygnet.pose.iterative): RegressorConfig overrides over `regressor` (frame
+    # "pose" implied), trained like it; the units' poses are its `refiner_iterations` passes from the first network's
+    # poses (the rows keep the first network's ADD(S) as add_s_stage1). None: no refiner.
+    refiner: dict[str, Any] | None = None
+    refiner_iterations: int = 2
     val_fraction: float = 0.1
     # oracle votes (keygnet.pose.oracle.OracleConfig)
     oracle_noise_mm: float = 2.0
@@ -51,6 +71,25 @@ class BenchPreset:
     eval_errors: tuple[str, ...] = ("vsd", "mssd", "mspd")
     device: str = "cpu"
     num_threads: int = 0  # torch threads for the whole run (0: leave torch's default); runtime only, like device
+
+    def __post_init__(self) -> None:
+        from ..validation import check_number
+
+        for name in ("oracle_sets", "net_sets"):
+            bad = [k for k in getattr(self, name) if k not in SET_KINDS]
+            if bad:
+                raise ConfigError(f"BenchPreset.{name}: unknown keypoint-set kinds {bad}; expected some of "
+                                  f"{', '.join(SET_KINDS)}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"BenchPreset.seeds must be distinct training seeds, at least one; got {self.seeds!r}")
+        for s in self.seeds:
+            check_number("BenchPreset", "seeds", s, 0, integer=True)
+        check_number("BenchPreset", "refiner_iterations", self.refiner_iterations, 1, integer=True)
+        for pair in self.confirm:
+            if len(pair) != 2 or pair[1] not in MODES:
+                raise ConfigError(f"BenchPreset.confirm: (scheme, mode) pairs with mode in {MODES}; got {pair!r}")
+        object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
+        object.__setattr__(self, "confirm", tuple((str(a), str(b)) for a, b in self.confirm))
 
     def target_error_of(self, scheme: str) -> float:
         """The validation vote error whose training time is reported: the preset's, else the scheme's own."""
@@ -82,15 +121,20 @@ PRESETS: dict[str, BenchPreset] = {
         optimize=dict(steps=10, random_starts=1, max_segments=8, points=64, fps_samples=5000),
         regressor=dict(widths=(32, 64), global_width=64, head_widths=(32,), embed_dim=8, train_points=64,
                        batch_size=8, epochs=2, lr=3e-3, frame="pca", target_norm="scale", normal_k=8),
-        val_fraction=0.2, model_points=300, eval_errors=("mssd", "mspd")),
-    # this 2-core machine: ~40-60 minutes, all 8 LM-O objects
+        val_fraction=0.2, model_points=300, eval_errors=("mssd", "mspd"),
+        refiner=dict(epochs=2), seeds=(0, 1), confirm=(("offset", "mimo"),)),
+    # this 2-core machine: all 8 LM-O objects, one training seed, < 90 minutes
     "small": BenchPreset(
         name="small",
         data=DataConfig(scenes=20, images=25, points=512, min_objects=4, max_objects=6, test_scenes=4, test_images=15),
-        keygnet=dict(epochs=4, batch_size=16, points=256),
+        net_sets=("heuristic", "keygnet", "keygnet-tight", "optimize"),
+        # 12 epochs: the cpu preset's alpha/beta swap at epoch 8 is reached (4 epochs after it)
+        keygnet=dict(epochs=12, batch_size=16, points=256),
         keygnet_segments=48,
         optimize=dict(steps=150, inits=("fps", "bbox"), random_starts=0, max_segments=48, points=128),
         regressor=dict(_REG_CPU, epochs=16),
+        refiner=dict(epochs=16, pose_noise_deg=20.0),
+        confirm=(("offset", "mimo"),),
         num_threads=1),  # on 2 cores shared with other jobs one torch thread is ~4x faster per step than two
     # the paper's sizes, for a GPU (not run on this machine)
     "paper": BenchPreset(
@@ -102,13 +146,23 @@ PRESETS: dict[str, BenchPreset] = {
         optimize=dict(steps=300),
         regressor=dict(widths=(64, 128, 256), global_width=1024, head_widths=(256, 128), embed_dim=32,
                        train_points=1024, batch_size=32, epochs=100, lr=1e-3, frame="pca", target_norm="scale"),
+        net_sets=("heuristic", "keygnet", "keygnet-tight", "optimize"),
+        refiner=dict(epochs=100, pose_noise_deg=20.0),
+        seeds=(0, 1, 2), confirm=(("radial", "mimo"), ("offset", "mimo"), ("vector", "mimo")),
         device="auto"),
 }
 
 
+# the verdict: `small` over three training seeds, the paired contrast confirmed by dedicated networks for offset and
+# radial in MIMO
+PRESETS["verdict"] = replace(PRESETS["small"], name="verdict", seeds=(0, 1, 2),
+                             confirm=(("offset", "mimo"), ("radial", "mimo")))
+
+
 def get_preset(name: str, seed: int | None = None, schemes: tuple[str, ...] | None = None,
-               device: str | None = None) -> BenchPreset:
-    """A named preset (tiny, small, paper) with the seed (of the data and every random choice), schemes, device."""
+               device: str | None = None, train_seeds: tuple[int, ...] | None = None) -> BenchPreset:
+    """A named preset (tiny, small, verdict, paper) with the data seed (of the data, the keypoint sets and the
+    oracle), schemes, device and the networks' training seeds."""
     if name not in PRESETS:
         raise ConfigError(f"unknown benchmark preset {name!r}; expected one of {', '.join(PRESETS)}")
     p = PRESETS[name]
@@ -121,4 +175,6 @@ def get_preset(name: str, seed: int | None = None, schemes: tuple[str, ...] | No
         p = replace(p, schemes=tuple(s for s in REGISTRY if s in schemes))
     if device is not None:
         p = replace(p, device=device)
+    if train_seeds is not None:
+        p = replace(p, seeds=tuple(int(s) for s in train_seeds))
     return p

@@ -93,21 +93,67 @@ def score_rows(scores: Mapping[str, Any], poses, base: Mapping[str, Any], obj_id
     return rows
 
 
-def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], source, scheme: str,
-              csv: Path, preset: BenchPreset, model_points, progress: bool):
-    """Poses of the test segments, their BOP CSV and the BOP 19 + ADD(S) scores (targets of the test objects)."""
-    from ..metrics.bop_score import Bop19Config, evaluate_bop19
-    from ..pose.pipeline import PipelineConfig, estimate_poses
+class Evaluation(NamedTuple):
+    """A unit's poses (PoseResults), its BOP 19 + ADD(S) scores, (with a refiner) the first network's pooled ADD(S)
+    recall before the refiner passes, and the test vote error of the votes the poses came from with its part shared
+    by each segment's voters (`Scheme.vote_error_parts`; None for the oracle)."""
 
-    poses = estimate_poses(test, kps, source, PipelineConfig(scheme=scheme), model_points=model_points,
-                           progress=progress)
-    poses.write_bop_csv(csv)
+    poses: Any
+    scores: dict[str, Any]
+    add_s_stage1: float | None = None
+    vote_error: Any = None
+
+
+class _Recorded:
+    """A VoteSource that keeps the last votes it predicted."""
+
+    def __init__(self, source: Any):
+        self.source, self.scheme, self.votes = source, source.scheme, None
+
+    def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray]) -> np.ndarray:
+        self.votes = self.source.predict(segments, keypoints)
+        return self.votes
+
+
+def _score(ds, split: str, test: SegmentSet, poses, preset: BenchPreset, errors: tuple[str, ...]) -> dict[str, Any]:
+    from ..metrics.bop_score import Bop19Config, evaluate_bop19
+
     objs = set(int(o) for o in test.object_ids)
     images = {(int(s), int(i)) for s, i in zip(test.scene_ids, test.im_ids)}
     targets = [t for t in ds.test_targets() if t.obj_id in objs and (t.scene_id, t.im_id) in images]
-    scores = evaluate_bop19(ds, poses.estimates(), split=split, targets=targets,
-                            config=Bop19Config(errors=tuple(preset.eval_errors)), progress=False)
-    return poses, scores
+    return evaluate_bop19(ds, poses.estimates(), split=split, targets=targets, config=Bop19Config(errors=errors),
+                          progress=False)
+
+
+def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], source, scheme: str,
+              csv: Path, preset: BenchPreset, model_points, progress: bool, refine=None) -> Evaluation:
+    """Poses of the test segments, their BOP CSV and the BOP 19 + ADD(S) scores (targets of the test objects).
+
+    refine: rotations (S, 3, 3) -> a VoteSource (a refiner's votes in those frames); its `preset.refiner_iterations`
+    passes start from the first poses."""
+    from ..pose.pipeline import PipelineConfig, estimate_poses
+
+    from ..pose.schemes import get_scheme
+    from ..pose.vote_targets import gt_keypoints_camera, segment_points_camera
+
+    pcfg = PipelineConfig(scheme=scheme)
+    rec = _Recorded(source)
+    poses = estimate_poses(test, kps, rec, pcfg, model_points=model_points, progress=progress)
+    stage1 = None
+    if refine is not None:
+        stage1 = _finite(_score(ds, split, test, poses, preset, ()).get("add_s", {}).get("recall_0.1d"))
+        for _ in range(preset.refiner_iterations):
+            R = np.where(poses.ok[:, None, None], poses.R, np.eye(3)[None])
+            prev = poses
+            rec = _Recorded(refine(R))
+            poses = estimate_poses(test, kps, rec, pcfg, model_points=model_points, progress=progress)
+            poses.predict_s += prev.predict_s
+            poses.vote_s += prev.vote_s
+    poses.write_bop_csv(csv)
+    sch = get_scheme(scheme)
+    parts = None if not len(test) else \
+        sch.vote_error_parts(rec.votes, sch.gt_votes(segment_points_camera(test), gt_keypoints_camera(test, kps), test.K))
+    return Evaluation(poses, _score(ds, split, test, poses, preset, tuple(preset.eval_errors)), stage1, parts)
 
 
 def _history_times(history: Mapping[str, list[dict]], target: float) -> dict[str, Any]:
@@ -125,11 +171,182 @@ def _history_times(history: Mapping[str, list[dict]], target: float) -> dict[str
     return out
 
 
-def _regressor_config(preset: BenchPreset, scheme: str, mode: str, k: int, scale: float):
+def _regressor_config(preset: BenchPreset, scheme: str, mode: str, k: int, scale: float, seed: int,
+                      overrides: Mapping[str, Any] | None = None):
+    """The RegressorConfig of a network: the preset's regressor (+ overrides), its training seed."""
     from ..pose.regressor import RegressorConfig
 
-    return RegressorConfig(**{**preset.regressor, "scheme": scheme, "mode": mode, "num_keypoints": k,
-                              "scale_mm": scale, "seed": preset.data.seed, "device": preset.device})
+    return RegressorConfig(**{**preset.regressor, **(overrides or {}), "scheme": scheme, "mode": mode,
+                              "num_keypoints": k, "scale_mm": scale, "seed": int(seed), "device": preset.device})
+
+
+@dataclass(frozen=True)
+class BenchUnit:
+    """One evaluation: scheme, keypoint-set kind, mode (oracle / siso / mimo); for networks the design (paired: the
+    set's slice of a network that votes for every set of net_sets; dedicated: its own network; confirm: its own
+    network with the preset's confirm_regressor) and the training seed."""
+
+    scheme: str
+    kind: str
+    mode: str
+    design: str | None = None
+    seed: int | None = None
+
+    @property
+    def keypoints_name(self) -> str:
+        """The set's name in the rows (bbox, fps, keygnet, ...; "<name>/dedicated" for the confirming networks)."""
+        name = set_name(self.scheme, self.kind)
+        return f"{name}/dedicated" if self.design == "confirm" else name
+
+    def name(self, test: str) -> str:
+        """File-safe unit id: synth__offset__fps__mimo (oracle), synth__offset__fps__mimo__paired__t0 (networks)."""
+        base = unit_name(test, self.scheme, set_name(self.scheme, self.kind), self.mode)
+        return base if self.mode == "oracle" else f"{base}__{self.design}__t{self.seed}"
+
+
+class _SetVotes:
+    """The votes of one keypoint set: a slice of a (paired) regressor's keypoints, predicted once per test set."""
+
+    def __init__(self, net: "_Network", keypoints: slice, test: str):
+        self.net, self.keypoints, self.test = net, keypoints, test
+        self.scheme = net.regressor.scheme
+
+    def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
+        if self.test not in self.net.votes:
+            self.net.votes[self.test] = self.net.regressor.predict(segments)
+        return self.net.votes[self.test][:, self.keypoints]
+
+
+@dataclass
+class _Network:
+    """A trained (or loaded) regressor, its history, where each keypoint set's votes are in its outputs, and its votes
+    per test set (predicted once, sliced per set)."""
+
+    regressor: Any
+    history: dict[str, list]
+    slices: dict[str, slice]
+    run_dir: Path
+    trained_now: bool
+    votes: dict[str, np.ndarray] = field(default_factory=dict)
+    refiner: Any = None  # a refiner VoteRegressor (frame "pose") for the same keypoints, or None
+
+    def source(self, unit: BenchUnit, test: str) -> _SetVotes:
+        return _SetVotes(self, self.slices[unit.kind], test)
+
+    def refiner_source(self, unit: BenchUnit):
+        """rotations (S, 3, 3) -> the refiner's votes of the unit's set in those frames (a VoteSource)."""
+        sl = self.slices[unit.kind]
+        return lambda R: _RefinerVotes(self.refiner, sl, R)
+
+
+class _RefinerVotes:
+    """A refiner's votes of one keypoint set (a slice of its keypoints) in given pose hypotheses (S, 3, 3)."""
+
+    def __init__(self, refiner: Any, keypoints: slice, rotations: np.ndarray):
+        self.refiner, self.keypoints, self.rotations = refiner, keypoints, rotations
+        self.scheme = refiner.scheme
+
+    def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
+        return self.refiner.predict(segments, frames=self.rotations)[:, self.keypoints]
+
+
+class _Networks:
+    """The vote networks of a run, trained (or read back from DIR/nets/) on first use and kept for the next units."""
+
+    def __init__(self, preset: BenchPreset, trn: SegmentSet, val: SegmentSet, sets, centres, scale: float,
+                 obj_ids: list[int], ndir: Path, progress: bool):
+        self.preset, self.trn, self.val, self.sets, self.centres = preset, trn, val, sets, centres
+        self.scale, self.obj_ids, self.ndir, self.progress = scale, obj_ids, ndir, progress
+        self.cache: dict[tuple, _Network] = {}
+
+    def get(self, u: BenchUnit) -> _Network:
+        from ..pose.vote_targets import scheme_keypoints
+
+        kinds = tuple(self.preset.net_sets) if u.design == "paired" else (u.kind,)
+        key = (u.scheme, u.mode, u.design, u.seed, kinds)
+        if key in self.cache:
+            return self.cache[key]
+        parts = [scheme_keypoints(self.sets[(u.scheme, kind)], self.centres, u.scheme) for kind in kinds]
+        kps = {o: np.concatenate([p[o] for p in parts], 0) for o in parts[0]}
+        slices, start = {}, 0
+        for kind, p in zip(kinds, parts):
+            n = len(next(iter(p.values())))
+            slices[kind] = slice(start, start + n)
+            start += n
+        label = "paired" if u.design == "paired" else set_name(u.scheme, u.kind)
+        run_dir = self.ndir / f"synth__{u.scheme}__{label}__{u.mode}__{u.design}__t{u.seed}"
+        over = self.preset.confirm_regressor if u.design == "confirm" else None
+        cfg = _regressor_config(self.preset, u.scheme, u.mode, start, self.scale, u.seed, over)
+        reg, history, now = self._trained(run_dir, kps, cfg)
+        net = _Network(reg, history, slices, run_dir, now)
+        if self.preset.refiner is not None:
+            rcfg = _regressor_config(self.preset, u.scheme, u.mode, start, self.scale, u.seed,
+                                     {**(over or {}), **self.preset.refiner, "frame": "pose"})
+            net.refiner, _, rnow = self._trained(run_dir.with_name(run_dir.name + "__refiner"), kps, rcfg)
+            net.trained_now = net.trained_now or rnow
+        self.cache = {key: net}  # one network in memory at a time: units of a network are consecutive
+        return net
+
+    def _trained(self, run_dir: Path, kps: Mapping[int, np.ndarray], cfg) -> tuple[Any, dict[str, list], bool]:
+        """The regressor of run_dir: read back when finished, else trained (resumed); and whether it trained now."""
+        from ..pose.regressor import VoteRegressor, train_regressor
+
+        if (run_dir / "regressor.pt").is_file() and (run_dir / "history.json").is_file():
+            return VoteRegressor.load(run_dir / "regressor.pt", device=cfg.device), \
+                read_json(run_dir / "history.json"), False
+        res = train_regressor(self.trn, kps, cfg, out_dir=run_dir, val=self.val, resume=True, progress=self.progress,
+                              obj_ids=self.obj_ids)
+        write_json(run_dir / "history.json", res.history)
+        return res.regressor, res.history, True
+
+
+def _instances(scores: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The per-target ADD(S) outcomes of a unit (keygnet.metrics.bop_score.add_s_outcomes)."""
+    from ..metrics.bop_score import add_s_outcomes
+
+    return add_s_outcomes(scores)
+
+
+def _group_key(rec: Mapping[str, Any]) -> tuple:
+    r = rec["rows"][0]
+    return (r.get("test", "synth"), r["scheme"], r["keypoints"], r["mode"])
+
+
+def pooled_rows(records: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """results.json rows: each (test, scheme, keypoints, mode) pooled over its training seeds (keygnet.bench.stats
+    .pool_seeds: means over seeds, `seeds`, `add_s_ci95`, and the `all_nosym` row)."""
+    from .stats import pool_seeds
+
+    groups: dict[tuple, list] = {}
+    for rec in records:
+        groups.setdefault(_group_key(rec), []).append(rec)
+    rows: list[dict[str, Any]] = []
+    for recs in groups.values():
+        rows.extend(pool_seeds(recs))
+    return rows
+
+
+def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> list[dict[str, Any]]:
+    """contrasts.json rows: per test, scheme, network mode and design, every net set against the heuristic (b − a,
+    paired over the instances and training seeds both have)."""
+    from .stats import contrasts
+
+    out: list[dict[str, Any]] = []
+    for scheme in preset.schemes:
+        heur = set_name(scheme, "heuristic")
+        for suffix in ("", "/dedicated"):
+            pairs = [(heur + suffix, set_name(scheme, k) + suffix) for k in preset.net_sets if k != "heuristic"]
+            names = {n for p in pairs for n in p}
+            recs = [r for r in records if r["rows"][0]["scheme"] == scheme and r["rows"][0]["keypoints"] in names
+                    and r["rows"][0]["mode"] != "oracle"]
+            if pairs and recs:
+                out.extend(contrasts(recs, pairs))
+    return out
+
+
+def write_contrasts(out: Path, rows: list[dict[str, Any]]) -> Path:
+    """DIR/contrasts.json (atomic)."""
+    return write_json(out / "contrasts.json", rows)
 
 
 def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
@@ -157,7 +374,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     from ..bop.dataset import BopDataset
     from ..pose.oracle import OracleConfig, OracleVotes
     from ..pose.pipeline import tiebreak_model_points
-    from ..pose.regressor import VoteRegressor, dataset_scale, train_regressor
+    from ..pose.regressor import dataset_scale
     from ..pose.schemes import SCHEMES
     from ..pose.vote_targets import model_centres, scheme_keypoints
     from .report import write_report
@@ -193,82 +410,89 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
 
     # cheap oracle units first, then the networks (offset, the scheme that learns most on a CPU, first; the others in
     # registry order), so that a run stopped early already holds the most informative rows
-    units = [(scheme, kind, "oracle") for scheme in preset.schemes for kind in preset.oracle_sets]
+    units = [BenchUnit(scheme, kind, "oracle") for scheme in preset.schemes for kind in preset.oracle_sets]
+    main_design = "paired" if preset.paired else "dedicated"
     for scheme in sorted(preset.schemes, key=lambda s: (s != "offset", list(SCHEMES).index(s))):
-        for kind in preset.net_sets:
-            for mode in preset.modes:
-                units.append((scheme, kind, mode))
+        for mode in preset.modes:
+            for tseed in preset.seeds:
+                units += [BenchUnit(scheme, kind, mode, main_design, tseed) for kind in preset.net_sets]
+                if (scheme, mode) in preset.confirm:
+                    units += [BenchUnit(scheme, kind, mode, "confirm", tseed) for kind in preset.net_sets]
     udir, edir, ndir = out / "units", out / "estimates", out / "nets"
     for d in (udir, edir, ndir):
         d.mkdir(exist_ok=True)
-    rows: list[dict[str, Any]] = []
+    records: list[dict[str, Any]] = []
     computed, trained = [], []
     oracle_cfg = OracleConfig(preset.oracle_noise_mm, preset.oracle_noise_per_100mm, preset.oracle_outliers, seed,
                               preset.oracle_shared)
+    networks = _Networks(preset, trn, val, sets, centres, scale, obj_ids, ndir, progress)
     bar = tqdm(total=len(units) * len(tests), desc="benchmark units", unit="unit", disable=not progress)
-    for scheme, kind, mode in units:
-        kp_name = set_name(scheme, kind)
-        kps = scheme_keypoints(sets[(scheme, kind)], centres, scheme)
+    for u in units:
+        kp_name = u.keypoints_name
+        kps = scheme_keypoints(sets[(u.scheme, u.kind)], centres, u.scheme)
         k = len(next(iter(kps.values())))
-        source = None
-        times: dict[str, Any] = {}
         for test, tds, split, tseg, tmp in tests:
-            name = unit_name(test, scheme, kp_name, mode)
+            name = u.name(test)
             path = udir / f"{name}.json"
             bar.set_postfix_str(name)
             if path.is_file():
-                rows.extend(read_json(path)["rows"])
+                records.append(read_json(path))
                 bar.update(1)
                 continue
             extra: dict[int, dict[str, Any]] = {}
-            base: dict[str, Any] = {"scheme": scheme, "keypoints": kp_name, "kind": kind, "mode": mode, "test": test,
-                                    "num_keypoints": k, "train_s": 0.0 if mode == "oracle" else None,
-                                    "time_to_error_s": None}
-            history = {}
-            if source is None:
-                if mode == "oracle":
-                    source = OracleVotes(scheme, oracle_cfg)
-                else:
-                    run_dir = ndir / unit_name("synth", scheme, kp_name, mode)
-                    cfg = _regressor_config(preset, scheme, mode, k, scale)
-                    if (run_dir / "regressor.pt").is_file() and (run_dir / "history.json").is_file():
-                        source = VoteRegressor.load(run_dir / "regressor.pt", device=cfg.device)
-                        history = read_json(run_dir / "history.json")
-                    else:
-                        res = train_regressor(trn, kps, cfg, out_dir=run_dir, val=val, resume=True,
-                                              progress=progress, obj_ids=obj_ids)
-                        source, history = res.regressor, res.history
-                        write_json(run_dir / "history.json", history)
-                        trained.append(name)
-                    times = _history_times(history, preset.target_error_of(scheme))
-            if mode != "oracle":
+            base: dict[str, Any] = {"scheme": u.scheme, "keypoints": kp_name, "kind": u.kind, "mode": u.mode,
+                                    "test": test, "num_keypoints": k, "design": u.design, "seed": u.seed,
+                                    "train_s": 0.0 if u.mode == "oracle" else None, "time_to_error_s": None}
+            history: dict[str, list] = {}
+            if u.mode == "oracle":
+                source = OracleVotes(u.scheme, oracle_cfg)
+            else:
+                net = networks.get(u)
+                if net.trained_now and net.run_dir.name not in trained:
+                    trained.append(net.run_dir.name)
+                history = net.history
+                source = net.source(u, test)
+                times = _history_times(history, preset.target_error_of(u.scheme))
                 tt = [v["time_to_error_s"] for v in times.values()]
+                val_errs = [v["val_err"] for v in times.values() if v["val_err"] is not None]
                 base.update(train_s=float(sum(v["train_s"] for v in times.values())),
                             steps=int(sum(v["steps"] for v in times.values())),
-                            time_to_error_s=None if any(t is None for t in tt) else float(sum(tt)),
-                            target_error=preset.target_error_of(scheme),
-                            val_err=_finite(np.mean([v["val_err"] for v in times.values() if v["val_err"] is not None]))
-                            if any(v["val_err"] is not None for v in times.values()) else None)
-                if mode == "siso":
+                            # a paired network's validation error is over every set's keypoints: no time to error
+                            time_to_error_s=None if u.design == "paired" or any(t is None for t in tt)
+                            else float(sum(tt)),
+                            target_error=preset.target_error_of(u.scheme),
+                            val_err=None if u.design == "paired" or not val_errs else _finite(np.mean(val_errs)),
+                            network=net.run_dir.name)
+                if u.mode == "siso":
                     for o in obj_ids:
                         v = times.get(f"obj_{o:06d}")
                         if v:
-                            extra[o] = {"train_s": v["train_s"], "time_to_error_s": v["time_to_error_s"],
-                                        "val_err": v["val_err"], "steps": v["steps"]}
+                            extra[o] = {"train_s": v["train_s"], "steps": v["steps"],
+                                        "time_to_error_s": None if u.design == "paired" else v["time_to_error_s"],
+                                        "val_err": None if u.design == "paired" else v["val_err"]}
             t0 = time.perf_counter()
-            poses, scores = _evaluate(tds, split, tseg, kps, source, scheme, edir / f"{name}.csv", preset, tmp,
-                                      progress=False)
+            refine = None if u.mode == "oracle" or net.refiner is None else net.refiner_source(u)
+            poses, scores, stage1, parts = _evaluate(tds, split, tseg, kps, source, u.scheme, edir / f"{name}.csv",
+                                                     preset, tmp, progress=False, refine=refine)
             base["eval_s"] = time.perf_counter() - t0
+            if u.mode != "oracle" and parts is not None:  # the test votes' error and its part shared by a segment
+                base.update(test_vote_err=parts.total, test_vote_shared=parts.shared)
             urows = score_rows(scores, poses, base, sorted(int(o) for o in tseg.object_ids), extra)
-            write_json(path, {"unit": name, "rows": urows, "history": history, "scores_ar": scores.get("ar")})
-            rows.extend(urows)
+            if refine is not None:  # the pooled row: the first network's ADD(S) before the refiner's passes
+                urows[0]["add_s_stage1"] = stage1
+            rec = {"unit": name, "seed": u.seed, "rows": urows, "instances": _instances(scores),
+                   "history": history if u.design != "paired" else {}, "scores_ar": scores.get("ar")}
+            write_json(path, rec)
+            records.append(rec)
             computed.append(name)
             bar.update(1)
     bar.close()
     timings["total_s"] = time.perf_counter() - t_start
+    rows = pooled_rows(records)
     result = BenchResult(out, rows, computed=computed, trained=trained)
     write_json(out / "results.json", rows)
     result.paths["results.json"] = out / "results.json"
+    result.paths["contrasts.json"] = write_contrasts(out, bench_contrasts(records, preset))
     result.paths.update(write_report(out, rows, preset, units_dir=udir))
     log = out / "runs.jsonl"
     with open(log, "a") as f:

@@ -17,11 +17,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     "vote regressors (SISO and MIMO) and score oracle and network poses (ADD(S), ADD(S) AUC, BOP AR, "
                     "keypoint error, training time to a fixed validation error). Writes DIR/results.json, "
                     "DIR/results.md and plots. A killed run resumes from its finished units (the default).")
-    p.add_argument("--preset", default="small", choices=("tiny", "small", "paper"),
-                   help="sizes and budgets: tiny (CI, < 3 min), small (this 2-core CPU, < 90 min), paper (a GPU)")
+    p.add_argument("--preset", default="small", choices=("tiny", "small", "verdict", "paper"),
+                   help="sizes and budgets: tiny (CI, < 3 min), small (this 2-core CPU, < 90 min), verdict (small "
+                        "with 3 training seeds and dedicated confirming networks, < 150 min), paper (a GPU)")
     p.add_argument("--out", type=Path, required=True, help="output folder (resumed when it holds a run)")
     p.add_argument("--device", default=None, help="cpu | cuda | cuda:N | auto (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the data and every random choice (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="data seed: the synthetic data, the keypoint sets, the oracle (default 0)")
+    p.add_argument("--seeds", type=int, default=None, metavar="N",
+                   help="train every vote network with the training seeds 0..N-1 and pool them (intervals over "
+                        "test instances and seeds; default: the preset's, small 1, verdict 3)")
     p.add_argument("--schemes", nargs="+", default=None, choices=scheme_names(),
                    help="voting schemes to run (default: all registered)")
     p.add_argument("--no-resume", dest="resume", action="store_false",
@@ -37,9 +42,14 @@ def run(args: argparse.Namespace) -> int:
     from ..bench.report import summary_table
     from ..fileio import check_writable
 
+    from ..validation import check_number
+
+    check_number("", "--seed", args.seed, 0, integer=True)
+    if args.seeds is not None:
+        check_number("", "--seeds", args.seeds, 1, 100, integer=True)
     check_writable(args.out, directory=True)
     preset = get_preset(args.preset, seed=args.seed, schemes=tuple(args.schemes) if args.schemes else None,
-                        device=args.device)
+                        device=args.device, train_seeds=None if args.seeds is None else tuple(range(args.seeds)))
     res = run_bench(args.out, preset, resume=args.resume, progress=not args.quiet, workers=args.workers)
     for test in ("synth", "real"):
         t = summary_table(res.rows, test)

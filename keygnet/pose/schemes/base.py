@@ -21,6 +21,20 @@ from ..fitting import PnPConfig, PoseFit, kabsch
 from ..vote_accumulation import VotedKeypoints, VotingConfig
 
 
+class VoteErrorParts(NamedTuple):
+    """A vote error and the part of it shared by a segment's voters, both in the scheme's `error_unit`.
+
+    total: the mean per-voter error (as Scheme.vote_error)
+    shared: per segment and keypoint, the size of the voters' mean error (offset: the norm of the mean error vector;
+    radial: |mean radius error|; vector: |mean signed angle| between predicted and GT directions), averaged. When
+    the errors are common to all voters, shared = total and voting averages nothing out; when they are independent,
+    shared is ~ total / sqrt(N).
+    """
+
+    total: float
+    shared: float
+
+
 class KeypointErrors(NamedTuple):
     """Per-keypoint errors of voted keypoints: mm (K,) and pixels (K,) (NaN where the scheme votes in 3D)."""
 
@@ -114,6 +128,15 @@ class Scheme(ABC):
         if self.vote_dim == 1:
             return float(np.mean(np.abs(pred_votes - gt)))
         return float(np.mean(np.linalg.norm(pred_votes - gt, axis=-1)))
+
+    def vote_error_parts(self, pred_votes: np.ndarray, gt: np.ndarray) -> VoteErrorParts:
+        """The vote error of predicted votes (S, K, N[, D]) against GT votes and its part shared by each segment's
+        voters (VoteErrorParts; default: Euclidean / absolute differences, the mean over axis 2 = the voters)."""
+        e = pred_votes - gt
+        if self.vote_dim == 1:
+            return VoteErrorParts(float(np.mean(np.abs(e))), float(np.mean(np.abs(e.mean(axis=2)))))
+        return VoteErrorParts(float(np.mean(np.linalg.norm(e, axis=-1))),
+                              float(np.mean(np.linalg.norm(e.mean(axis=2), axis=-1))))
 
     def constant_vote(self, train_votes: np.ndarray) -> np.ndarray:
         """The best constant vote per keypoint (K[, D]) of training votes (S, K, N[, D]): the median."""

@@ -9,7 +9,7 @@ from ... import vote_fields as V
 from ...geometry import project
 from ..fitting import PnPConfig, solve_pnp
 from ..vote_accumulation import VotedKeypoints, VotingConfig, vote_vector
-from .base import KeypointErrors, PoseFit, Scheme, SegmentFrame
+from .base import KeypointErrors, PoseFit, Scheme, SegmentFrame, VoteErrorParts
 
 
 class VectorScheme(Scheme):
@@ -64,6 +64,12 @@ class VectorScheme(Scheme):
         """Mean angle (degrees) between predicted and GT unit vectors."""
         cos = np.clip((pred_votes * gt).sum(-1), -1.0, 1.0)
         return float(np.degrees(np.mean(np.arccos(cos))))
+
+    def vote_error_parts(self, pred_votes: np.ndarray, gt: np.ndarray) -> VoteErrorParts:
+        """Mean angle (degrees) and the voters' mean signed angle (GT -> predicted), in absolute value, averaged."""
+        cross = gt[..., 0] * pred_votes[..., 1] - gt[..., 1] * pred_votes[..., 0]
+        signed = np.degrees(np.arctan2(cross, (pred_votes * gt).sum(-1)))
+        return VoteErrorParts(self.vote_error(pred_votes, gt), float(np.mean(np.abs(signed.mean(axis=2)))))
 
     def constant_vote(self, train_votes: np.ndarray) -> np.ndarray:
         """The normalised mean direction per keypoint (K, 2)."""

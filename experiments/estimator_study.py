@@ -1,0 +1,180 @@
+"""What makes the vote regressor competent: train variants on the `bench small` data, score each on its test scenes.
+
+For every variant (a set of RegressorConfig overrides over the benchmark's `small` regressor) this trains the
+networks of one scheme and mode on the bench's synthetic training segments (FPS-8 + centre for offset / vector,
+RCVPose corners for radial: the heuristic set of the scheme), then on the synthetic test segments reports
+
+- the test vote error (mm; degrees for vector), and the part of it shared by a segment's voters: per segment and
+  keypoint the norm of the mean error over the voters (offset: the mean of the 3D vote error vectors; radial: the
+  mean radius error; vector: the angle of the mean unit-vector error is not a distance, so none is given);
+- the voted keypoint error (mm) and the pooled ADD(S) (< 0.1 d, ADI for the symmetric objects) of the poses.
+
+Usage (from the repository root; the data are generated once into OUT/data, each variant trains into OUT/<name>):
+
+    python experiments/estimator_study.py --scheme offset --mode mimo --variants base steps4x
+    python experiments/estimator_study.py --list
+
+The table is printed and written to OUT/<scheme>_<mode>.md / .json (one row per variant, appended as they finish).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from experiments.common import DEFAULT_OUT  # noqa: E402
+
+#: RegressorConfig overrides over the bench preset's regressor (keygnet.bench.presets PRESETS["small"].regressor)
+VARIANTS: dict[str, dict] = {
+    "base": {},  # the bench small regressor as it is
+    "steps4x": {"epochs": 64},
+    "steps16x": {"epochs": 256},
+    "points512": {"epochs": 64, "train_points": 512},
+    "dgcnn": {"epochs": 64, "arch": "dgcnn", "k": 16},
+    "per_object": {"epochs": 64, "head": "per_object"},
+    "no_residual": {"epochs": 64, "offset_residual": False},
+    "camera": {"epochs": 64, "frame": "camera", "target_norm": "keypoint"},
+    "wide": {"epochs": 64, "widths": (64, 128, 256), "global_width": 512, "head_widths": (256, 128)},
+    "smooth_l1": {"epochs": 64, "loss": "smooth_l1"},
+    # a refiner (frame "pose"): votes predicted in the axes of the `base` network's pose, 2 passes
+    "refiner": {"frame": "pose", "pose_noise_deg": 20.0, "_stage1": "base", "_iterations": 2},
+    "refiner4x": {"epochs": 64, "frame": "pose", "pose_noise_deg": 20.0, "_stage1": "steps4x", "_iterations": 2},
+}
+
+
+def shared_part(scheme: str, pred: np.ndarray, gt: np.ndarray) -> float | None:
+    """Mean over segments and keypoints of the norm of the voters' mean vote error (mm); None for vector votes.
+
+    pred, gt: (S, K, N[, D]) votes of the scheme (radial radii mm, offset vectors mm)."""
+    if scheme == "radial":
+        return float(np.mean(np.abs((pred - gt).mean(axis=2))))
+    if scheme == "offset":
+        return float(np.mean(np.linalg.norm((pred - gt).mean(axis=2), axis=-1)))
+    return None
+
+
+def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed: int) -> dict:
+    """Train (or resume) one variant and score it on the bench small test segments."""
+    import torch
+
+    from keygnet.bench.data import prepare_data
+    from keygnet.bench.presets import PRESETS
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.keypoints.heuristics import heuristic_set
+    from keygnet.metrics.bop_score import Bop19Config, evaluate_bop19
+    from keygnet.pose.pipeline import PipelineConfig, estimate_poses, tiebreak_model_points
+    from keygnet.pose.regressor import (RegressorConfig, RegressorTrainResult, VoteRegressor, dataset_scale,
+                                        train_regressor)
+    from keygnet.pose.schemes import get_scheme
+    from keygnet.pose.vote_targets import gt_keypoints_camera, model_centres, scheme_keypoints, segment_points_camera
+
+    torch.set_num_threads(threads)
+    preset = PRESETS["small"]
+    data = prepare_data(out / "data", preset.data, progress=True)
+    ds = BopDataset(data.root)
+    obj_ids = sorted(int(o) for o in data.train.object_ids)
+    sch = get_scheme(scheme)
+    heur = heuristic_set("rcvpose" if sch.heuristic == "bbox" else sch.heuristic, ds, sch.num_keypoints, obj_ids,
+                         seed=preset.data.seed)  # as the bench's heuristic sets (keygnet.bench.keypoints)
+    kps = scheme_keypoints(dict(heur.keypoints), model_centres(ds.models_info), scheme)
+    k = len(next(iter(kps.values())))
+    trn, val = data.train.split(preset.val_fraction, preset.data.seed)
+    scale = dataset_scale(ds.models_info, obj_ids)
+
+    def trained(variant: str):
+        over = {k: v for k, v in VARIANTS[variant].items() if not k.startswith("_")}
+        cfg = RegressorConfig(**{**preset.regressor, **over, "scheme": scheme, "mode": mode, "num_keypoints": k,
+                                 "scale_mm": scale, "seed": seed})
+        run = out / f"{scheme}_{mode}_{variant}_s{seed}"
+        if (run / "regressor.pt").is_file():  # finished: read back (its history is in the file)
+            reg = VoteRegressor.load(run / "regressor.pt")
+            return RegressorTrainResult(reg, reg.history)
+        return train_regressor(trn, kps, cfg, out_dir=run, val=val, resume=True, progress=True, obj_ids=obj_ids)
+
+    t0 = time.perf_counter()
+    res = trained(name)
+    train_s = sum(h[-1]["elapsed_s"] for h in res.history.values() if h)
+    steps = sum(int(h[-1]["step"]) for h in res.history.values() if h)
+    test = data.test
+    tds = BopDataset(data.test_dataset_root)
+    mp = tiebreak_model_points(tds, obj_ids, preset.model_points, preset.data.seed)
+    gt = sch.gt_votes(segment_points_camera(test), gt_keypoints_camera(test, kps), test.K)
+    pcfg = PipelineConfig(scheme=scheme)
+    if "_stage1" in VARIANTS[name]:  # a refiner: first the stage-1 network's poses, then refiner passes
+        from keygnet.pose.iterative import HypothesisVotes, refine_poses
+
+        first = estimate_poses(test, kps, trained(VARIANTS[name]["_stage1"]).regressor, pcfg, model_points=mp)
+        poses = first
+        for _ in range(VARIANTS[name]["_iterations"]):
+            hyp = np.where(poses.ok[:, None, None], poses.R, np.eye(3)[None])
+            pred = HypothesisVotes(res.regressor, hyp).predict(test, kps)
+            poses = refine_poses(test, kps, res.regressor, poses, pcfg, mp, iterations=1)
+    else:
+        pred = res.regressor.predict(test, kps)
+        poses = estimate_poses(test, kps, res.regressor, pcfg, model_points=mp)
+    vote_err = sch.vote_error(pred, gt)
+    images = {(int(s), int(i)) for s, i in zip(test.scene_ids, test.im_ids)}
+    targets = [t for t in tds.test_targets() if t.obj_id in obj_ids and (t.scene_id, t.im_id) in images]
+    scores = evaluate_bop19(tds, poses.estimates(), split="test", targets=targets,
+                            config=Bop19Config(errors=("mssd",)), progress=False)
+    row = {"variant": name, "scheme": scheme, "mode": mode, "seed": seed, "overrides": {k: v for k, v in VARIANTS[name].items()},
+           "steps": steps, "train_s": round(train_s, 1), "wall_s": round(time.perf_counter() - t0, 1),
+           "test_vote_err": vote_err, "shared": shared_part(scheme, pred, gt),
+           "kp_err_mm": float(np.nanmean(poses.kp_err_mm)), "add_s": 100 * float(scores["add_s"]["recall_0.1d"]),
+           "val_err": res.history[next(iter(res.history))][-1].get("val_err")}
+    return row
+
+
+def write_table(out: Path, scheme: str, mode: str, rows: list[dict]) -> Path:
+    """OUT/<scheme>_<mode>.md (and .json): one row per variant."""
+    unit = "deg" if scheme == "vector" else "mm"
+    lines = [f"| variant | steps | train s | test vote error {unit} | shared part {unit} | voted kp error mm | ADD(S) % |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        sh = "–" if r["shared"] is None else f"{r['shared']:.1f} ({100 * r['shared'] / r['test_vote_err']:.0f} %)"
+        lines.append(f"| `{r['variant']}` | {r['steps']} | {r['train_s']:.0f} | {r['test_vote_err']:.1f} | {sh} | "
+                     f"{r['kp_err_mm']:.1f} | {r['add_s']:.1f} |")
+    md = out / f"{scheme}_{mode}.md"
+    md.write_text("\n".join(lines) + "\n")
+    (out / f"{scheme}_{mode}.json").write_text(json.dumps(rows, indent=1))
+    return md
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT / "estimator_study")
+    ap.add_argument("--scheme", default="offset", choices=("radial", "offset", "vector"))
+    ap.add_argument("--mode", default="mimo", choices=("siso", "mimo"))
+    ap.add_argument("--variants", nargs="+", default=["base"])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0, help="training seed (the data seed is the preset's)")
+    ap.add_argument("--list", action="store_true", help="print the variants and exit")
+    a = ap.parse_args(argv)
+    if a.list:
+        for k, v in VARIANTS.items():
+            print(f"{k:12s} {v}")
+        return 0
+    bad = [v for v in a.variants if v not in VARIANTS]
+    if bad:
+        ap.error(f"unknown variants {bad}; --list shows them")
+    a.out.mkdir(parents=True, exist_ok=True)
+    path = a.out / f"{a.scheme}_{a.mode}.json"
+    rows = json.loads(path.read_text()) if path.is_file() else []
+    for v in a.variants:
+        rows = [r for r in rows if not (r["variant"] == v and r["seed"] == a.seed)]
+        rows.append(run_variant(a.out, v, a.scheme, a.mode, a.threads, a.seed))
+        md = write_table(a.out, a.scheme, a.mode, rows)
+        print(md.read_text(), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
