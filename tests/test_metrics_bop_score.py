@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from keygnet.bop.dataset import BopDataset, Target
 from keygnet.cli import main
+from keygnet.errors import DataError
 from keygnet.metrics import (Bop19Config, add, estimates_from_gt, evaluate_bop19, symmetric_obj_ids,
                              symmetry_transformations, vocap, write_results)
 from keygnet.metrics.bop_score import assign_errors, dataset_key, greedy_match, gt_validity
@@ -104,6 +105,47 @@ def test_missing_and_low_scored_estimates(lmo, lmo_gt):
     assert s["ar_mssd"] == pytest.approx(5 / 8) and s["ar_mspd"] == pytest.approx(5 / 8)
     assert s["per_object"]["5"]["ar"] == 0.0 and s["per_object"]["8"]["ar"] == 0.0
     assert s["ar_complete"] is False
+
+
+def test_add_s_outcomes_per_target_instance_pool_to_the_recall(synth):
+    from keygnet.metrics.bop_score import OUTCOME_KEYS, add_s_outcomes
+
+    ests = estimates_from_gt(synth, "test")
+    kept, shifts = [], {}
+    for n, e in enumerate(ests):
+        if n % 5 == 4:
+            continue  # no estimate for this GT
+        d = synth.models_info[e.obj_id].diameter
+        f = (0.05, 0.2, 0.0)[n % 3]  # below, above and at zero of the 0.1 d threshold
+        kept.append(replace(e, t=e.t + np.array([f * d, 0.0, 0.0])))
+        shifts[(e.scene_id, e.im_id, e.obj_id)] = f * d
+    s = evaluate_bop19(synth, kept, config=Bop19Config(errors=("mssd",)))
+    out = add_s_outcomes(s)
+    assert out == s["add_s"]["per_target"] and len(out) == s["n_targets"] and all(set(r) == set(OUTCOME_KEYS)
+                                                                                   for r in out)
+    ok = np.array([r["ok"] for r in out], float)
+    assert 0 < ok.mean() < 1 and ok.mean() == pytest.approx(s["add_s"]["recall_0.1d"], abs=1e-15)
+    for o, v in s["per_object"].items():
+        mine = [r["ok"] for r in out if r["obj_id"] == int(o)]
+        assert len(mine) == v["targets"] and np.mean(mine) == pytest.approx(v["add_s_recall_0.1d"], abs=1e-15)
+    keys = [(r["scene_id"], r["im_id"], r["obj_id"], r["gt_id"]) for r in out]
+    assert len(set(keys)) == len(keys)
+    sym = set(s["add_s"]["symmetric_ids_recall"])
+    sp = synth.split("test")
+    for r in out:
+        rec = sp.scene(r["scene_id"]).image(r["im_id"])
+        assert rec.gts[r["gt_id"]].obj_id == r["obj_id"]  # gt_id indexes the image's scene_gt list
+        assert r["symmetric"] == (r["obj_id"] in sym) and r["diameter_mm"] == synth.models_info[r["obj_id"]].diameter
+        key = (r["scene_id"], r["im_id"], r["obj_id"])
+        if r["err_mm"] is None:
+            assert r["ok"] is False
+        elif not r["symmetric"] and key in shifts:  # ADD of a shift is its length (one instance per object here)
+            assert r["err_mm"] == pytest.approx(shifts[key], abs=1e-6)
+            assert r["ok"] == (r["err_mm"] < 0.1 * r["diameter_mm"])
+    assert any(r["err_mm"] is None for r in out)
+    json.dumps(out, allow_nan=False)  # plain JSON: no inf
+    with pytest.raises(DataError, match="per-target"):
+        add_s_outcomes({"ar": 1.0})
 
 
 # ------------------------------------------------------------------ the pieces, against BOP's loops

@@ -14,14 +14,15 @@ What BOP does, and so this module:
   threshold; recall = matched valid GTs / valid GTs, pooled over all targets; AR of an error type = mean recall
   over its thresholds (and taus), AR = mean of AR_VSD, AR_MSSD and AR_MSPD.
 ADD(S) (not part of BOP 19): each valid GT takes the error of the estimate greedily matched to it by score and
-lowest error (no threshold), inf when none; recall at 0.1 diameter (strict <) and PoseCNN's AUC up to 100 mm.
+lowest error (no threshold), inf when none; recall at 0.1 diameter (strict <) and PoseCNN's AUC up to 100 mm;
+the outcome of each valid GT instance is kept (scores["add_s"]["per_target"], `add_s_outcomes`) for intervals.
 """
 
 from __future__ import annotations
 
 import re as _re
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -421,12 +422,19 @@ class Bop19Evaluator:
                       symmetric_obj_ids(name, self.dataset.models_info, "posecnn"))
         lists: dict[str, dict[int, list[np.ndarray]]] = {k: {o: [] for o in obj_ids}
                                                          for k in ("add", "adi", "adds_recall", "adds_auc")}
+        per_target: list[dict[str, Any]] = []
         for grp in groups:
             if not len(grp.gt_ids):
                 continue
             valid = grp.gt_valid
             a = assign_errors(grp.errors["add"], valid)[valid]
             i = assign_errors(grp.errors["adi"], valid)[valid]
+            d = float(self.dataset.models_info[grp.obj_id].diameter)
+            sym = grp.obj_id in sym_recall
+            for gid, err in zip(grp.gt_ids[valid], i if sym else a):
+                per_target.append({"scene_id": int(grp.scene_id), "im_id": int(grp.im_id), "obj_id": int(grp.obj_id),
+                                   "gt_id": int(gid), "err_mm": float(err) if np.isfinite(err) else None,
+                                   "diameter_mm": d, "symmetric": bool(sym), "ok": bool(err < 0.1 * d)})
             lists["add"][grp.obj_id].append(a)
             lists["adi"][grp.obj_id].append(i)
             lists["adds_recall"][grp.obj_id].append(i if grp.obj_id in sym_recall else a)
@@ -455,7 +463,28 @@ class Bop19Evaluator:
             "symmetric_ids_auc": sorted(sym_auc),
             "errors_mm": {k: {str(o): cat[k][o].tolist() for o in obj_ids} for k in ("adds_recall", "adds_auc", "adi",
                                                                                        "add")},
+            "per_target": per_target,
         }
+
+
+#: Keys of one ADD(S) outcome record (`scores["add_s"]["per_target"]`, `add_s_outcomes`).
+OUTCOME_KEYS = ("scene_id", "im_id", "obj_id", "gt_id", "err_mm", "diameter_mm", "symmetric", "ok")
+
+
+def add_s_outcomes(scores: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The ADD(S) outcome of every valid GT target instance of an evaluation (evaluate_bop19's scores).
+
+    One record per valid GT instance (the population of `recall_0.1d`, in target order): scene_id, im_id, obj_id,
+    gt_id (the instance's index in the image's scene_gt.json list), err_mm (ADI for the symmetric objects of
+    `symmetric_ids_recall`, ADD otherwise, in mm, of the estimate greedily matched to it; None when no estimate
+    was), diameter_mm, symmetric (ADI used) and ok (err_mm < 0.1 diameter, strict). mean(ok) is `recall_0.1d`.
+    Raises DataError when the scores hold no ADD(S) outcomes (Bop19Config.add_s off, or written before they were).
+    """
+    add = scores.get("add_s") if isinstance(scores, Mapping) else None
+    if not isinstance(add, Mapping) or "per_target" not in add:
+        raise DataError(None, "these scores hold no per-target ADD(S) outcomes (add_s.per_target): evaluate with "
+                              "Bop19Config(add_s=True)")
+    return [dict(r) for r in add["per_target"]]
 
 
 def ar_label(errors: tuple[str, ...] | list[str]) -> str:
