@@ -7,7 +7,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from ..fileio import atomic_path, read_json
+from ..fileio import atomic_path, read_json, write_json
 from ..plots import pyplot, save_figure
 from ..pose.schemes import SCHEMES, get_scheme
 
@@ -15,10 +15,36 @@ LMO_NAMES: dict[int, str] = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duc
                              12: "holepuncher"}
 KIND_ORDER = ("heuristic", "keygnet", "keygnet-shared", "optimize")
 MODE_ORDER = ("siso", "mimo", "oracle")
+#: obj_id of the pooled row over the objects scored with ADD, not ADI (keygnet.bench.stats.NOSYM)
+NOSYM = "all_nosym"
+#: The paper's LM-O ADD(S) in %, (heuristic keypoints, KeyGNet keypoints), per scheme and mode; the anchor each
+#: scheme stands for. Source: KeyGNet, WACV 2024, Table on LM-O (heuristic -> KeyGNet, SISO and MIMO).
+PAPER_LMO_ADD_S: dict[str, dict[str, Any]] = {
+    "vector": {"anchor": "PVNet", "mimo": (31.7, 47.9), "siso": (40.8, 48.0)},
+    "offset": {"anchor": "PVN3D", "mimo": (53.9, 70.3), "siso": (63.2, 70.5)},
+    "radial": {"anchor": "RCVPose", "mimo": (62.0, 75.6), "siso": (71.1, 75.5)},
+}
 
 
 def _pct(v: Any) -> str:
     return "–" if v is None or not np.isfinite(float(v)) else f"{100.0 * float(v):.1f}"
+
+
+def _signed(v: Any) -> str:
+    return "–" if v is None or not np.isfinite(float(v)) else f"{100.0 * float(v):+.1f}"
+
+
+def _with_ci(v: Any, ci: Any, signed: bool = False) -> str:
+    """A fraction in %, with its interval when given: "56.3 [52.1, 60.4]"."""
+    txt = (_signed if signed else _pct)(v)
+    if ci is None or v is None or len(ci) != 2 or any(c is None for c in ci):
+        return txt
+    return f"{txt} [{_pct(ci[0])}, {_pct(ci[1])}]"
+
+
+def _is_obj(o: Any) -> bool:
+    """An object row's obj_id (not a pooled row: "all", "all_nosym")."""
+    return o not in ("all", NOSYM)
 
 
 def _num(v: Any, fmt: str = ".1f") -> str:
@@ -36,7 +62,11 @@ def _error_unit(scheme: str) -> str:
 
 
 def _obj_label(o: Any) -> str:
-    return "all (pooled)" if o == "all" else f"{LMO_NAMES.get(int(o), 'obj')} ({int(o)})"
+    if o == "all":
+        return "all (pooled)"
+    if o == NOSYM:
+        return "all non-symmetric (pooled)"
+    return f"{LMO_NAMES.get(int(o), 'obj')} ({int(o)})"
 
 
 def _sorted_sets(rows: Sequence[Mapping[str, Any]], scheme: str) -> list[str]:
@@ -49,23 +79,26 @@ def _index(rows: Sequence[Mapping[str, Any]]) -> dict[tuple, Mapping[str, Any]]:
 
 
 def per_object_table(rows: Sequence[Mapping[str, Any]], test: str, scheme: str, metric: str = "add_s") -> str:
-    """Rows: objects (+ pooled); columns: mode x keypoint set; cells: metric in %."""
+    """Rows: objects (+ pooled, + pooled over the non-symmetric objects when rows have it); columns: mode x keypoint
+    set; cells: metric in %, ADD(S) with its 95 % interval where rows carry add_s_ci95."""
     idx = _index(rows)
     sets = _sorted_sets([r for r in rows if r.get("test", "synth") == test], scheme)
     modes = [m for m in MODE_ORDER if any(r["mode"] == m and r["scheme"] == scheme and r.get("test", "synth") == test
                                           for r in rows)]
     cols = [(m, s) for m in modes for s in sets if (test, scheme, s, m, "all") in idx]
-    objs = sorted({int(r["obj_id"]) for r in rows if r["obj_id"] != "all" and r["scheme"] == scheme
+    objs = sorted({int(r["obj_id"]) for r in rows if _is_obj(r["obj_id"]) and r["scheme"] == scheme
                    and r.get("test", "synth") == test})
     if not cols:
         return ""
+    nosym = [NOSYM] if any((test, scheme, s, m, NOSYM) in idx for m, s in cols) else []
     head = "| object | " + " | ".join(f"{m.upper()} {s}" for m, s in cols) + " |"
     lines = [head, "|---|" + "---:|" * len(cols)]
-    for o in [*objs, "all"]:
+    for o in [*objs, *nosym, "all"]:
         cells = []
         vals = [idx.get((test, scheme, s, m, str(o)), {}).get(metric) for m, s in cols]
         for (m, s), v in zip(cols, vals):
-            txt = _pct(v)
+            ci = idx.get((test, scheme, s, m, str(o)), {}).get(f"{metric}_ci95") if metric == "add_s" else None
+            txt = _with_ci(v, ci)
             # bold the best keypoint set within each mode
             same = [float(vv) for (mm, _), vv in zip(cols, vals) if mm == m and vv is not None]
             if v is not None and len(same) > 1 and min(same) < float(v) == max(same):
@@ -76,19 +109,31 @@ def per_object_table(rows: Sequence[Mapping[str, Any]], test: str, scheme: str, 
 
 
 def summary_table(rows: Sequence[Mapping[str, Any]], test: str) -> str:
-    """Pooled rows: scheme, keypoints, mode, ADD(S), AUC, AR (VSD/MSSD/MSPD), keypoint error, training time."""
+    """Pooled rows: scheme, keypoints, mode, ADD(S), AUC, AR (VSD/MSSD/MSPD), keypoint error, training time.
+
+    Rows pooled over training seeds (keygnet.bench.stats.pool_seeds) add their seed count and the 95 % interval of
+    ADD(S), and the ADD(S) of their "all_nosym" row (non-symmetric objects only)."""
     sel = [r for r in rows if r["obj_id"] == "all" and r.get("test", "synth") == test]
     if not sel:
         return ""
+    idx = _index(rows)
+    seeds = any("seeds" in r for r in sel)
+    nosym = any(r["obj_id"] == NOSYM and r.get("test", "synth") == test for r in rows)
     key = lambda r: (r["scheme"], MODE_ORDER.index(r["mode"]), KIND_ORDER.index(r.get("kind", "heuristic"))
                      if r.get("kind") in KIND_ORDER else 9)
-    lines = ["| scheme | keypoints | mode | ADD(S) | ADD(S) AUC | AR | AR_VSD | AR_MSSD | AR_MSPD | kp err mm "
+    lines = ["| scheme | keypoints | mode | " + ("seeds | " if seeds else "") + "ADD(S) | "
+             + ("ADD(S) non-sym | " if nosym else "") + "ADD(S) AUC | AR | AR_VSD | AR_MSSD | AR_MSPD | kp err mm "
              "| val err | train s | s to target |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---|---|---|" + ("---:|" if seeds else "") + "---:|" + ("---:|" if nosym else "")
+             + "---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in sorted(sel, key=key):
         tgt = r.get("target_error")
-        lines.append(f"| {r['scheme']} | {r['keypoints']} | {r['mode']} | {_pct(r.get('add_s'))} | "
-                     f"{_pct(r.get('add_s_auc'))} | {_pct(r.get('ar'))} | {_pct(r.get('ar_vsd'))} | "
+        ns = idx.get((test, r["scheme"], r["keypoints"], r["mode"], NOSYM), {})
+        lines.append(f"| {r['scheme']} | {r['keypoints']} | {r['mode']} | "
+                     + (f"{len(r.get('seeds') or [])} | " if seeds else "")
+                     + f"{_with_ci(r.get('add_s'), r.get('add_s_ci95'))} | "
+                     + (f"{_with_ci(ns.get('add_s'), ns.get('add_s_ci95'))} | " if nosym else "")
+                     + f"{_pct(r.get('add_s_auc'))} | {_pct(r.get('ar'))} | {_pct(r.get('ar_vsd'))} | "
                      f"{_pct(r.get('ar_mssd'))} | {_pct(r.get('ar_mspd'))} | {_num(r.get('kp_err_mm'))} | "
                      f"{_num(r.get('val_err'))} | {_num(r.get('train_s'), '.0f')} | "
                      f"{_num(r.get('time_to_error_s'), '.0f') if r['mode'] != 'oracle' else '–'}"
@@ -113,6 +158,114 @@ def gap_table(rows: Sequence[Mapping[str, Any]], test: str, metric: str = "add_s
     return "\n".join(out) if n else ""
 
 
+def _contrast_label(c: Mapping[str, Any]) -> str:
+    if c.get("mode_a", c["mode"]) != c.get("mode_b", c["mode"]):
+        return f"{c['a']} {str(c['mode_a']).upper()} → {c['b']} {str(c['mode_b']).upper()}"
+    return f"{str(c['mode']).upper()} {c['a']} → {c['b']}"
+
+
+def contrasts_table(contrasts: Sequence[Mapping[str, Any]], test: str) -> str:
+    """Paired contrasts (keygnet.bench.stats.contrasts rows) of one test, pooled rows ("all", "all_nosym"): ADD(S)
+    of a and b, b − a with its 95 % interval, training seeds and instances paired."""
+    sel = [c for c in contrasts if c.get("test", "synth") == test and not _is_obj(c["obj_id"])]
+    if not sel:
+        return ""
+    first: dict[tuple[str, str], int] = {}
+    for c in sel:
+        first.setdefault((c["scheme"], _contrast_label(c)), len(first))
+    sel.sort(key=lambda c: (first[(c["scheme"], _contrast_label(c))], c["obj_id"] != "all"))  # all, then non-sym
+    lines = ["| scheme | contrast (a → b) | objects | ADD(S) a | ADD(S) b | b − a [95 %] | seeds | instances |",
+             "|---|---|---|---:|---:|---:|---:|---:|"]
+    for c in sel:
+        lines.append(f"| {c['scheme']} | {_contrast_label(c)} | {_obj_label(c['obj_id'])} | {_pct(c.get('a_add_s'))} | "
+                     f"{_pct(c.get('b_add_s'))} | {_with_ci(c.get('diff'), c.get('ci95'), signed=True)} | "
+                     f"{len(c.get('seeds') or [])} | {c.get('n_instances', '–')} |")
+    return "\n".join(lines)
+
+
+def contrasts_per_object_table(contrasts: Sequence[Mapping[str, Any]], test: str, scheme: str) -> str:
+    """Rows: objects (+ pooled); columns: the scheme's contrasts; cells: b − a ADD(S) in % with its 95 % interval."""
+    sel = [c for c in contrasts if c.get("test", "synth") == test and c["scheme"] == scheme]
+    cols: list[str] = []
+    cells: dict[tuple[str, str], Mapping[str, Any]] = {}
+    for c in sel:
+        lab = _contrast_label(c)
+        if lab not in cols:
+            cols.append(lab)
+        cells[(lab, str(c["obj_id"]))] = c
+    objs = sorted({int(c["obj_id"]) for c in sel if _is_obj(c["obj_id"])})
+    if not cols or not objs:
+        return ""
+    pooled = [o for o in (NOSYM, "all") if any(str(o) == k[1] for k in cells)]
+    lines = ["| object | " + " | ".join(cols) + " |", "|---|" + "---:|" * len(cols)]
+    for o in [*objs, *pooled]:
+        row = [cells.get((lab, str(o)), {}) for lab in cols]
+        lines.append(f"| {_obj_label(o)} | " + " | ".join(_with_ci(c.get("diff"), c.get("ci95"), signed=True)
+                                                           for c in row) + " |")
+    return "\n".join(lines)
+
+
+def paper_claim_table(rows: Sequence[Mapping[str, Any]], contrasts: Sequence[Mapping[str, Any]] | None, test: str,
+                      heuristic: str = "heuristic", learned: str = "keygnet", obj_id: str = "all") -> str:
+    """The paper's claim beside ours: per scheme, heuristic → learned ADD(S) for MIMO and SISO and the SISO − MIMO
+    gap, our pooled values (95 % intervals where rows and contrasts carry them) next to PAPER_LMO_ADD_S.
+
+    Ours: the pooled rows (obj_id) of the kinds `heuristic` and `learned`; the learned − heuristic column and the
+    gaps come from the paired contrasts where given (kinds heuristic → learned in one mode; one kind MIMO → SISO),
+    otherwise from the rows without an interval. The gap row's last columns are gap(learned) − gap(heuristic)."""
+    contrasts = contrasts or []
+    pooled = {(r["scheme"], r.get("kind", r["keypoints"]), r["mode"]): r for r in rows
+              if r.get("test", "synth") == test and str(r["obj_id"]) == obj_id}
+    found = {}
+    for c in contrasts:
+        if c.get("test", "synth") != test or str(c["obj_id"]) != obj_id:
+            continue
+        found[(c["scheme"], c.get("a_kind", c["a"]), c.get("b_kind", c["b"]), c.get("mode_a", c["mode"]),
+               c.get("mode_b", c["mode"]))] = c
+
+    def diff(scheme: str, ka: str, kb: str, ma: str, mb: str) -> tuple[float | None, Any]:
+        c = found.get((scheme, ka, kb, ma, mb))
+        if c is not None:
+            return c.get("diff"), c.get("ci95")
+        a = pooled.get((scheme, ka, ma), {}).get("add_s")
+        b = pooled.get((scheme, kb, mb), {}).get("add_s")
+        return (None if a is None or b is None else float(b) - float(a)), None
+
+    head = ["| scheme (anchor) | | ours: heuristic | ours: learned | ours: learned − heuristic | paper: heuristic | "
+            "paper: KeyGNet | paper: KeyGNet − heuristic |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = []
+    for scheme in _schemes({k[0] for k in pooled}):
+        paper = PAPER_LMO_ADD_S.get(scheme)
+        if paper is None or not any((scheme, k, m) in pooled for k in (heuristic, learned) for m in ("siso", "mimo")):
+            continue
+        name = f"{scheme} ({paper['anchor']})"
+        for mode in ("mimo", "siso"):
+            h, l = pooled.get((scheme, heuristic, mode), {}), pooled.get((scheme, learned, mode), {})
+            d, ci = diff(scheme, heuristic, learned, mode, mode)
+            ph, pl = paper[mode]
+            lines.append(f"| {name} | {mode.upper()} | {_with_ci(h.get('add_s'), h.get('add_s_ci95'))} | "
+                         f"{_with_ci(l.get('add_s'), l.get('add_s_ci95'))} | {_with_ci(d, ci, signed=True)} | "
+                         f"{ph:.1f} | {pl:.1f} | {pl - ph:+.1f} |")
+        gh, gh_ci = diff(scheme, heuristic, heuristic, "mimo", "siso")
+        gl, gl_ci = diff(scheme, learned, learned, "mimo", "siso")
+        gg = None if gh is None or gl is None else gl - gh
+        ph, pl = paper["siso"][0] - paper["mimo"][0], paper["siso"][1] - paper["mimo"][1]
+        lines.append(f"| {name} | SISO − MIMO | {_with_ci(gh, gh_ci, signed=True)} | {_with_ci(gl, gl_ci, signed=True)} "
+                     f"| {_signed(gg)} | {ph:+.1f} | {pl:+.1f} | {pl - ph:+.1f} |")
+    return "\n".join(head + lines) if lines else ""
+
+
+def write_contrasts(out: str | Path, contrasts: Sequence[Mapping[str, Any]]) -> Path:
+    """DIR/contrasts.json: the rows of keygnet.bench.stats.contrasts (a JSON list), written atomically."""
+    return write_json(Path(out) / "contrasts.json", [dict(c) for c in contrasts])
+
+
+def read_contrasts(out: str | Path) -> list[dict[str, Any]]:
+    """The rows of DIR/contrasts.json; [] when the run has none."""
+    path = Path(out) / "contrasts.json"
+    return list(read_json(path)) if path.is_file() else []
+
+
 def wins(rows: Sequence[Mapping[str, Any]], test: str = "synth", metric: str = "add_s") -> list[str]:
     """Plain-language lines: per scheme and mode, does the best learned set beat the heuristic (pooled, per object)?"""
     idx = _index(rows)
@@ -124,7 +277,7 @@ def wins(rows: Sequence[Mapping[str, Any]], test: str = "synth", metric: str = "
         if not heur:
             continue
         h = heur[0]
-        objs = sorted({int(r["obj_id"]) for r in rows if r["obj_id"] != "all" and r["scheme"] == scheme
+        objs = sorted({int(r["obj_id"]) for r in rows if _is_obj(r["obj_id"]) and r["scheme"] == scheme
                        and r.get("test", "synth") == test})
         for mode in MODE_ORDER:
             hv = idx.get((test, scheme, h, mode, "all"), {}).get(metric)
@@ -148,8 +301,9 @@ def wins(rows: Sequence[Mapping[str, Any]], test: str = "synth", metric: str = "
 
 
 def markdown_report(rows: Sequence[Mapping[str, Any]], preset_name: str, seed: int, command: str,
-                    partial: bool = False) -> str:
-    """The whole results.md."""
+                    partial: bool = False, contrasts: Sequence[Mapping[str, Any]] | None = None) -> str:
+    """The whole results.md (with the paired contrasts' tables when given)."""
+    contrasts = list(contrasts or [])
     lines = [f"# keygnet bench — preset `{preset_name}`, seed {seed}" + (" (PARTIAL)" if partial else ""), "",
              f"Command: `{command}`", "",
              "ADD(S): fraction of valid GT instances with ADD(S) < 0.1 d (ADI for eggbox 10 and glue 11), in %; "
@@ -159,6 +313,10 @@ def markdown_report(rows: Sequence[Mapping[str, Any]], preset_name: str, seed: i
              "s to target: seconds until the validation vote error first reached the target (– never). "
              "Oracle: GT votes + distance-growing noise + outliers, no network. Best keypoint set per mode in bold.",
              ""]
+    if any(r.get("add_s_ci95") for r in rows) or contrasts:
+        lines += ["[low, high]: 95 % percentile bootstrap interval, resampling the training seeds and the test "
+                  "instances (paired for contrasts: the same seeds and instances for a and b); seeds: training "
+                  "seeds pooled; non-sym: pooled over the objects scored with ADD, not ADI (docs/bench.md).", ""]
     for test in ("synth", "real"):
         if not any(r.get("test", "synth") == test for r in rows):
             continue
@@ -167,6 +325,18 @@ def markdown_report(rows: Sequence[Mapping[str, Any]], preset_name: str, seed: i
         g = gap_table(rows, test)
         if g:
             lines += ["### SISO − MIMO gap (ADD(S), pooled)", "", g, ""]
+        p = paper_claim_table(rows, contrasts, test)
+        if p:
+            lines += ["### The paper's claim beside ours (ADD(S) %, pooled)", "",
+                      "Paper: KeyGNet (WACV 2024), LM-O test set, each anchor's own network; ours: this test data "
+                      "and the benchmark's vote regressor.", "", p, ""]
+        c = contrasts_table(contrasts, test)
+        if c:
+            lines += ["### Paired contrasts (ADD(S) %, b − a)", "", c, ""]
+            for scheme in _schemes(x["scheme"] for x in contrasts if x.get("test", "synth") == test):
+                t = contrasts_per_object_table(contrasts, test, scheme)
+                if t:
+                    lines += [f"### {scheme}: contrasts per object (ADD(S) %, b − a)", "", t, ""]
         for scheme in _schemes(r["scheme"] for r in rows):
             t = per_object_table(rows, test, scheme, "add_s")
             if t:
@@ -194,16 +364,23 @@ def plot_add_per_object(rows: Sequence[Mapping[str, Any]], path: Path, test: str
                              squeeze=False)
     for i, scheme in enumerate(schemes):
         sets = _sorted_sets(rows, scheme)
-        objs = sorted({int(r["obj_id"]) for r in rows if r["obj_id"] != "all" and r["scheme"] == scheme})
+        objs = sorted({int(r["obj_id"]) for r in rows if _is_obj(r["obj_id"]) and r["scheme"] == scheme})
         x = np.arange(len(objs) + 1)
         for j, mode in enumerate(modes):
             ax = axes[i, j]
             w = 0.8 / max(len(sets), 1)
             for n, s in enumerate(sets):
-                vals = [idx.get((test, scheme, s, mode, str(o)), {}).get("add_s") for o in [*objs, "all"]]
+                cells = [idx.get((test, scheme, s, mode, str(o)), {}) for o in [*objs, "all"]]
+                vals = [c.get("add_s") for c in cells]
                 if all(v is None for v in vals):
                     continue
-                ax.bar(x + (n - (len(sets) - 1) / 2) * w, [100 * (v or 0) for v in vals], w, label=s)
+                err = None  # 95 % intervals as error bars, where the rows carry them
+                if any(c.get("add_s_ci95") for c in cells):
+                    err = np.array([[100 * ((v or 0) - c["add_s_ci95"][0]), 100 * (c["add_s_ci95"][1] - (v or 0))]
+                                    if c.get("add_s_ci95") and v is not None else [0.0, 0.0]
+                                    for c, v in zip(cells, vals)]).T
+                ax.bar(x + (n - (len(sets) - 1) / 2) * w, [100 * (v or 0) for v in vals], w, label=s, yerr=err,
+                       error_kw={"elinewidth": 0.6, "capsize": 1})
             ax.set_xticks(x, [LMO_NAMES.get(o, str(o)) for o in objs] + ["all"], rotation=45, fontsize=7)
             ax.set_ylim(0, 100)
             ax.set_title(f"{scheme} {mode.upper()}", fontsize=9)
@@ -218,13 +395,14 @@ def plot_add_per_object(rows: Sequence[Mapping[str, Any]], path: Path, test: str
 def plot_training_curves(units_dir: Path, path: Path, targets: Mapping[str, float]) -> Path | None:
     """Validation vote error vs training seconds, one panel per scheme, one line per keypoint set x mode, target
     dashed. SISO: at each epoch, the mean over its networks of the error against the sum of their seconds (they
-    train one after the other, so that is the wall-clock time SISO needs to reach that point)."""
+    train one after the other, so that is the wall-clock time SISO needs to reach that point). Units of several
+    training seeds (names <test>__<scheme>__<set>__<mode>__<seed...>) give one line each, labelled once."""
     plt = pyplot()
 
     curves: dict[str, list[tuple[str, str, np.ndarray, np.ndarray]]] = {}
     for f in sorted(Path(units_dir).glob("synth__*.json")):
         d = read_json(f)
-        _, scheme, kp, mode = d["unit"].split("__")
+        scheme, kp, mode = d["unit"].split("__")[1:4]
         hist = [[(r["elapsed_s"], r["val_err"]) for r in h if "val_err" in r] for h in (d.get("history") or {}).values()]
         hist = [h for h in hist if h]
         if not hist:
@@ -238,10 +416,12 @@ def plot_training_curves(units_dir: Path, path: Path, targets: Mapping[str, floa
     fig, axes = plt.subplots(1, len(schemes), figsize=(5 * len(schemes), 3.6), squeeze=False)
     for ax, scheme in zip(axes[0], schemes):
         colors: dict[str, str] = {}
-        for kp, mode, t, e in sorted(curves[scheme]):
+        labelled: set[tuple[str, str]] = set()
+        for kp, mode, t, e in sorted(curves[scheme], key=lambda c: c[:2]):
             c = colors.setdefault(kp, f"C{len(colors)}")
             ax.plot(t, e, color=c, ls="-" if mode == "mimo" else ":", lw=1.6, marker=".", ms=3,
-                    label=f"{kp} {mode.upper()}")
+                    label=None if (kp, mode) in labelled else f"{kp} {mode.upper()}")
+            labelled.add((kp, mode))
         if scheme in targets:
             ax.axhline(targets.get(scheme, get_scheme(scheme).target_error), ls="--", color="k", lw=0.8,
                        label="target")
@@ -254,14 +434,15 @@ def plot_training_curves(units_dir: Path, path: Path, targets: Mapping[str, floa
 
 
 def write_report(out: Path, rows: Sequence[Mapping[str, Any]], preset, units_dir: Path | None = None,
-                 partial: bool = False) -> dict[str, Path]:
-    """OUT/results.md, OUT/add_s_per_object.png, OUT/training_curves.png (those that have data)."""
+                 partial: bool = False, contrasts: Sequence[Mapping[str, Any]] | None = None) -> dict[str, Path]:
+    """OUT/results.md, OUT/add_s_per_object.png, OUT/training_curves.png (those that have data); contrasts: the
+    rows of keygnet.bench.stats.contrasts, tabled in results.md (write them with write_contrasts)."""
     out = Path(out)
     seed = preset.data.seed
     schemes = " ".join(preset.schemes)
     command = f"keygnet bench --preset {preset.name} --out {out.name} --seed {seed} --schemes {schemes}"
     paths: dict[str, Path] = {}
-    md = markdown_report(rows, preset.name, seed, command, partial)
+    md = markdown_report(rows, preset.name, seed, command, partial, contrasts)
     with atomic_path(out / "results.md", suffix=".md") as tmp:
         Path(tmp).write_text(md)
     paths["results.md"] = out / "results.md"
