@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-from keygnet.bench.report import (PAPER_LMO_ADD_S, contrasts_per_object_table, contrasts_table, markdown_report,
-                                  paper_claim_table, per_object_table, plot_add_per_object, plot_training_curves,
+from keygnet.bench.report import (PAPER_LMO_ADD_S, contrasts_per_object_table, contrasts_table,
+                                  gap_contrasts_table, markdown_report, paper_claim_table, per_object_table, plot_add_per_object, plot_training_curves,
                                   read_contrasts, summary_table, write_contrasts)
-from keygnet.bench.stats import ContrastSpec, contrasts, pool_all
+from keygnet.bench.stats import ContrastSpec, contrasts, gap_contrasts, pool_all
 
 
 def _row(kp, kind, mode, o, v, ci=None, seeds=None, scheme="vector", test="synth"):
@@ -143,7 +143,16 @@ def test_pooled_records_to_report_end_to_end():
                          ContrastSpec("keygnet", "keygnet", "mimo", "siso")])
     t = paper_claim_table(rows, c, "synth").splitlines()
     assert len(t) == 5 and t[2].startswith("| offset (PVN3D) | MIMO | ") and t[2].count("[") == 3
-    assert t[4].count("[") == 2  # the gaps carry intervals, their difference does not
+    assert t[4].count("[") == 2  # the gaps carry intervals, their difference needs the gap contrast
+    g = gap_contrasts(recs, [("heuristic", "keygnet")])
+    t = paper_claim_table(rows, c + g, "synth").splitlines()
+    assert t[4].count("[") == 3
+    gt = gap_contrasts_table(c + g, "synth").splitlines()
+    assert len(gt) == 2 + 2 and gt[2].startswith("| offset | fps → keygnet | all (pooled) |")
+    assert gt[3].startswith("| offset | fps → keygnet | all non-symmetric (pooled) |")
+    assert "gap" not in contrasts_table(c + g, "synth")  # the gap rows have their own table
+    md = markdown_report(rows, "small", 0, "cmd", contrasts=c + g)
+    assert "Change of the SISO − MIMO gap" in md
     s = summary_table(rows, "synth")
     assert "| offset | fps | siso | 2 |" in s
     assert "ape (1)" in contrasts_per_object_table(c, "synth", "offset")

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from keygnet.bench.stats import (CI, ContrastSpec, bootstrap_ci, bootstrap_means, contrasts, outcome_table,
-                                 paired_ci, pool_all, pool_seeds)
+from keygnet.bench.stats import (CI, ContrastSpec, bootstrap_ci, bootstrap_means, contrasts, gap_contrasts,
+                                 outcome_table, paired_ci, pool_all, pool_seeds)
 from keygnet.errors import ConfigError, DataError
 
 
@@ -200,3 +200,34 @@ def test_contrasts_pair_the_common_seeds_and_instances():
         contrasts(a + [far], [("fps", "keygnet")])
     with pytest.raises(ConfigError, match="both modes"):
         contrasts(a, [ContrastSpec("fps", "fps", "mimo")])
+
+
+def test_gap_contrasts():
+    recs = []
+    for s in (0, 1):
+        for mode, pa, pb in (("siso", 0.6, 0.7), ("mimo", 0.3, 0.65)):
+            recs.append(_record(s, _oks(s + (mode == "mimo"), p=(pa,) * 3), mode=mode))
+            recs.append(_record(s, _oks(s + 5 + (mode == "mimo"), p=(pb,) * 3), kp="keygnet", kind="keygnet",
+                                mode=mode))
+    rows = gap_contrasts(recs, [("heuristic", "keygnet")])
+    assert [r["obj_id"] for r in rows] == ["all", "all_nosym", 1, 5, 10]
+    tab = {(kp, m): outcome_table([r for r in recs if f"__{kp}__{m}__" in r["unit"]]).ok
+           for kp in ("fps", "keygnet") for m in ("siso", "mimo")}
+    ga, gb = tab["fps", "siso"] - tab["fps", "mimo"], tab["keygnet", "siso"] - tab["keygnet", "mimo"]
+    r = rows[0]
+    assert (r["statistic"], r["mode"], r["a"], r["b"], r["seeds"], r["n_instances"]) == \
+        ("gap", "siso-mimo", "fps", "keygnet", [0, 1], 90)
+    assert r["a_gap"] == pytest.approx(ga.mean()) and r["b_gap"] == pytest.approx(gb.mean())
+    assert r["diff"] == pytest.approx(gb.mean() - ga.mean()) and r["diff"] < 0  # keygnet narrows the gap here
+    assert r["ci95"] == list(bootstrap_ci(gb - ga)[1:]) and r["ci95"][0] <= r["diff"] <= r["ci95"][1]
+    # the same as the two gaps' paired contrasts under the same draws
+    gaps = contrasts(recs, [ContrastSpec("fps", "fps", "mimo", "siso"), ContrastSpec("keygnet", "keygnet", "mimo",
+                                                                                       "siso")])
+    assert [g["diff"] for g in gaps if g["obj_id"] == "all"] == pytest.approx([r["a_gap"], r["b_gap"]])
+    # identical sets: no change, interval [0, 0]; a unit missing: no row
+    twin = [dict(x, rows=[dict(y, keypoints="twin", kind="twin") for y in x["rows"]]) for x in recs
+            if "__fps__" in x["unit"]]
+    same = gap_contrasts(recs + twin, [("fps", "twin")])
+    assert all(x["diff"] == 0.0 and x["ci95"] == [0.0, 0.0] for x in same) and len(same) == 5
+    assert gap_contrasts([x for x in recs if "keygnet__mimo" not in x["unit"]], [("heuristic", "keygnet")]) == []
+    json.dumps(rows, allow_nan=False)

@@ -167,7 +167,8 @@ def _contrast_label(c: Mapping[str, Any]) -> str:
 def contrasts_table(contrasts: Sequence[Mapping[str, Any]], test: str) -> str:
     """Paired contrasts (keygnet.bench.stats.contrasts rows) of one test, pooled rows ("all", "all_nosym"): ADD(S)
     of a and b, b − a with its 95 % interval, training seeds and instances paired."""
-    sel = [c for c in contrasts if c.get("test", "synth") == test and not _is_obj(c["obj_id"])]
+    sel = [c for c in contrasts if c.get("test", "synth") == test and not _is_obj(c["obj_id"])
+           and c.get("statistic", "add_s") == "add_s"]
     if not sel:
         return ""
     first: dict[tuple[str, str], int] = {}
@@ -185,7 +186,8 @@ def contrasts_table(contrasts: Sequence[Mapping[str, Any]], test: str) -> str:
 
 def contrasts_per_object_table(contrasts: Sequence[Mapping[str, Any]], test: str, scheme: str) -> str:
     """Rows: objects (+ pooled); columns: the scheme's contrasts; cells: b − a ADD(S) in % with its 95 % interval."""
-    sel = [c for c in contrasts if c.get("test", "synth") == test and c["scheme"] == scheme]
+    sel = [c for c in contrasts if c.get("test", "synth") == test and c["scheme"] == scheme
+           and c.get("statistic", "add_s") == "add_s"]
     cols: list[str] = []
     cells: dict[tuple[str, str], Mapping[str, Any]] = {}
     for c in sel:
@@ -205,6 +207,22 @@ def contrasts_per_object_table(contrasts: Sequence[Mapping[str, Any]], test: str
     return "\n".join(lines)
 
 
+def gap_contrasts_table(contrasts: Sequence[Mapping[str, Any]], test: str) -> str:
+    """The change of the SISO − MIMO gap from keypoint set a to b (keygnet.bench.stats.gap_contrasts rows, pooled
+    rows "all" and "all_nosym"): each set's gap and gap(b) − gap(a) with its 95 % interval."""
+    sel = [c for c in contrasts if c.get("test", "synth") == test and not _is_obj(c["obj_id"])
+           and c.get("statistic") == "gap"]
+    if not sel:
+        return ""
+    lines = ["| scheme | sets (a → b) | objects | gap a | gap b | gap b − gap a [95 %] | seeds | instances |",
+             "|---|---|---|---:|---:|---:|---:|---:|"]
+    for c in sorted(sel, key=lambda c: (c["scheme"], c["a"], c["b"], c["obj_id"] != "all")):
+        lines.append(f"| {c['scheme']} | {c['a']} → {c['b']} | {_obj_label(c['obj_id'])} | {_signed(c.get('a_gap'))} | "
+                     f"{_signed(c.get('b_gap'))} | {_with_ci(c.get('diff'), c.get('ci95'), signed=True)} | "
+                     f"{len(c.get('seeds') or [])} | {c.get('n_instances', '–')} |")
+    return "\n".join(lines)
+
+
 def paper_claim_table(rows: Sequence[Mapping[str, Any]], contrasts: Sequence[Mapping[str, Any]] | None, test: str,
                       heuristic: str = "heuristic", learned: str = "keygnet", obj_id: str = "all") -> str:
     """The paper's claim beside ours: per scheme, heuristic → learned ADD(S) for MIMO and SISO and the SISO − MIMO
@@ -212,7 +230,8 @@ def paper_claim_table(rows: Sequence[Mapping[str, Any]], contrasts: Sequence[Map
 
     Ours: the pooled rows (obj_id) of the kinds `heuristic` and `learned`; the learned − heuristic column and the
     gaps come from the paired contrasts where given (kinds heuristic → learned in one mode; one kind MIMO → SISO),
-    otherwise from the rows without an interval. The gap row's last columns are gap(learned) − gap(heuristic)."""
+    otherwise from the rows without an interval. The gap row's third column is gap(learned) − gap(heuristic), with
+    its interval where a gap contrast (statistic "gap", keygnet.bench.stats.gap_contrasts) is given."""
     contrasts = contrasts or []
     pooled = {(r["scheme"], r.get("kind", r["keypoints"]), r["mode"]): r for r in rows
               if r.get("test", "synth") == test and str(r["obj_id"]) == obj_id}
@@ -220,11 +239,11 @@ def paper_claim_table(rows: Sequence[Mapping[str, Any]], contrasts: Sequence[Map
     for c in contrasts:
         if c.get("test", "synth") != test or str(c["obj_id"]) != obj_id:
             continue
-        found[(c["scheme"], c.get("a_kind", c["a"]), c.get("b_kind", c["b"]), c.get("mode_a", c["mode"]),
-               c.get("mode_b", c["mode"]))] = c
+        found[(c.get("statistic", "add_s"), c["scheme"], c.get("a_kind", c["a"]), c.get("b_kind", c["b"]),
+               c.get("mode_a", c["mode"]), c.get("mode_b", c["mode"]))] = c
 
     def diff(scheme: str, ka: str, kb: str, ma: str, mb: str) -> tuple[float | None, Any]:
-        c = found.get((scheme, ka, kb, ma, mb))
+        c = found.get(("add_s", scheme, ka, kb, ma, mb))
         if c is not None:
             return c.get("diff"), c.get("ci95")
         a = pooled.get((scheme, ka, ma), {}).get("add_s")
@@ -248,10 +267,13 @@ def paper_claim_table(rows: Sequence[Mapping[str, Any]], contrasts: Sequence[Map
                          f"{ph:.1f} | {pl:.1f} | {pl - ph:+.1f} |")
         gh, gh_ci = diff(scheme, heuristic, heuristic, "mimo", "siso")
         gl, gl_ci = diff(scheme, learned, learned, "mimo", "siso")
-        gg = None if gh is None or gl is None else gl - gh
+        gg, gg_ci = None if gh is None or gl is None else gl - gh, None
+        g = found.get(("gap", scheme, heuristic, learned, "mimo", "siso"))
+        if g is not None:
+            gg, gg_ci = g.get("diff"), g.get("ci95")
         ph, pl = paper["siso"][0] - paper["mimo"][0], paper["siso"][1] - paper["mimo"][1]
         lines.append(f"| {name} | SISO − MIMO | {_with_ci(gh, gh_ci, signed=True)} | {_with_ci(gl, gl_ci, signed=True)} "
-                     f"| {_signed(gg)} | {ph:+.1f} | {pl:+.1f} | {pl - ph:+.1f} |")
+                     f"| {_with_ci(gg, gg_ci, signed=True)} | {ph:+.1f} | {pl:+.1f} | {pl - ph:+.1f} |")
     return "\n".join(head + lines) if lines else ""
 
 
@@ -333,10 +355,13 @@ def markdown_report(rows: Sequence[Mapping[str, Any]], preset_name: str, seed: i
         c = contrasts_table(contrasts, test)
         if c:
             lines += ["### Paired contrasts (ADD(S) %, b − a)", "", c, ""]
-            for scheme in _schemes(x["scheme"] for x in contrasts if x.get("test", "synth") == test):
-                t = contrasts_per_object_table(contrasts, test, scheme)
-                if t:
-                    lines += [f"### {scheme}: contrasts per object (ADD(S) %, b − a)", "", t, ""]
+        c = gap_contrasts_table(contrasts, test)
+        if c:
+            lines += ["### Change of the SISO − MIMO gap (ADD(S) %, paired)", "", c, ""]
+        for scheme in _schemes(x["scheme"] for x in contrasts if x.get("test", "synth") == test):
+            t = contrasts_per_object_table(contrasts, test, scheme)
+            if t:
+                lines += [f"### {scheme}: contrasts per object (ADD(S) %, b − a)", "", t, ""]
         for scheme in _schemes(r["scheme"] for r in rows):
             t = per_object_table(rows, test, scheme, "add_s")
             if t:

@@ -15,6 +15,7 @@ Every function here is deterministic for its `seed`: same seed, same numbers.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any, Mapping, NamedTuple, Sequence
 
@@ -338,21 +339,30 @@ def _kind(records: Sequence[Mapping[str, Any]]) -> str:
     return str(row.get("kind", row["keypoints"]))
 
 
-def _paired_tables(ra: Sequence[Mapping[str, Any]], rb: Sequence[Mapping[str, Any]], what: str):
-    """Outcome tables of two units over the seeds both have and the instances every one of those seeds has."""
-    sa, sb = _by_seed(ra), _by_seed(rb)
-    seeds = sorted(set(sa) & set(sb), key=lambda s: (s is None, s))
+def _paired_tables(*units: Sequence[Mapping[str, Any]], what: str) -> list[Outcomes]:
+    """Outcome tables of units over the seeds all have and the instances every one of those seeds has in all."""
+    by = [_by_seed(r) for r in units]
+    seeds = sorted(set.intersection(*(set(b) for b in by)), key=lambda s: (s is None, s))
     if not seeds:
-        raise DataError(None, f"contrast {what}: the units share no training seed (a: {sorted(sa, key=str)}, "
-                              f"b: {sorted(sb, key=str)})")
+        raise DataError(None, f"contrast {what}: the units share no training seed ("
+                              + "; ".join(str(sorted(b, key=str)) for b in by) + ")")
     common: set | None = None
     for s in seeds:
-        both = set(_instances(sa[s])) & set(_instances(sb[s]))
-        common = both if common is None else common & both
+        for b in by:
+            inst = set(_instances(b[s]))
+            common = inst if common is None else common & inst
     keys = sorted(common or ())
     if not keys:
         raise DataError(None, f"contrast {what}: the units share no test instance")
-    return _table(sa, seeds, keys), _table(sb, seeds, keys)
+    return [_table(b, seeds, keys) for b in by]
+
+
+def _selections(t: Outcomes) -> list[tuple[Any, np.ndarray]]:
+    """The instance columns of the rows "all", "all_nosym" (when any instance is scored with ADD), each object."""
+    sel: list[tuple[Any, np.ndarray]] = [("all", np.ones(len(t.keys), bool))]
+    if (~t.symmetric).any():
+        sel.append((NOSYM, ~t.symmetric))
+    return sel + [(int(o), t.obj_ids == o) for o in sorted(set(t.obj_ids.tolist()))]
 
 
 def contrasts(unit_records: Sequence[Mapping[str, Any]], pairs: Sequence[ContrastSpec | tuple], n_boot: int = 2000,
@@ -364,7 +374,7 @@ def contrasts(unit_records: Sequence[Mapping[str, Any]], pairs: Sequence[Contras
     row), the rows for obj_id "all", "all_nosym" (instances scored with ADD; when any) and each object:
     {test, scheme, mode ("siso", or "siso-mimo" when the modes differ: b's minus a's), mode_a, mode_b, a, b
     (keypoint-set names), a_kind, b_kind, obj_id, a_add_s, b_add_s (fractions), diff (b_add_s - a_add_s),
-    ci95 ([low, high], paired_ci), seeds (the training seeds both units have), n_instances (the instances every
+    ci95 ([low, high], paired_ci), statistic ("add_s"), seeds (the training seeds both units have), n_instances (the instances every
     one of those seeds has in both units, the population of the "all" row; per object: that object's)}.
     Raises DataError when two units to compare share no seed or no instance.
     """
@@ -385,18 +395,55 @@ def contrasts(unit_records: Sequence[Mapping[str, Any]], pairs: Sequence[Contras
                 if (kp_a, mode_a) == (kp_b, mode_b):
                     continue
                 what = f"{test} {scheme}: {kp_a} {mode_a} -> {kp_b} {mode_b}"
-                ta, tb = _paired_tables(ra, rb, what)
+                ta, tb = _paired_tables(ra, rb, what=what)
                 mode = mode_a if mode_a == mode_b else f"{mode_b}-{mode_a}"
-                base = {"test": test, "scheme": scheme, "mode": mode, "mode_a": mode_a, "mode_b": mode_b,
-                        "a": kp_a, "b": kp_b, "a_kind": _kind(ra), "b_kind": _kind(rb)}
-                sel = [("all", np.ones(len(ta.keys), bool))]
-                if (~ta.symmetric).any():
-                    sel.append((NOSYM, ~ta.symmetric))
-                sel += [(int(o), ta.obj_ids == o) for o in sorted(set(ta.obj_ids.tolist()))]
-                for obj, cols in sel:
+                base = {"test": test, "scheme": scheme, "statistic": "add_s", "mode": mode, "mode_a": mode_a,
+                        "mode_b": mode_b, "a": kp_a, "b": kp_b, "a_kind": _kind(ra), "b_kind": _kind(rb)}
+                for obj, cols in _selections(ta):
                     a, b = ta.ok[:, cols], tb.ok[:, cols]
                     c = paired_ci(a, b, n_boot, seed, level)
                     out.append({**base, "obj_id": obj, "a_add_s": float(a.mean()), "b_add_s": float(b.mean()),
                                 "diff": c.mean, "ci95": [c.low, c.high], "seeds": list(ta.seeds),
                                 "n_instances": int(cols.sum())})
+    return out
+
+
+def gap_contrasts(unit_records: Sequence[Mapping[str, Any]], pairs: Sequence[tuple[str, str]],
+                  mode_lo: str = "mimo", mode_hi: str = "siso", n_boot: int = 2000, seed: int = 0,
+                  level: float = 0.95) -> list[dict[str, Any]]:
+    """How much b changes the mode gap against a: (b[hi] - b[lo]) - (a[hi] - a[lo]) in ADD(S), paired.
+
+    pairs: (a, b) keypoint-set names or kinds, e.g. ("heuristic", "keygnet"): with the default modes, the change of
+    the SISO - MIMO gap that the learned keypoints bring (the paper: it narrows). The four units of a test and
+    scheme share seeds and instances (intersected as in `contrasts`); the statistic is linear in the four means,
+    so the bootstrap of the per-(seed, instance) combination is the paired bootstrap of the four units.
+    Rows as `contrasts` (statistic "gap", mode "siso-mimo", mode_a = mode_lo, mode_b = mode_hi) with a_gap and
+    b_gap (fractions) in place of a_add_s and b_add_s; diff = b_gap - a_gap; ci95 its percentile interval.
+    """
+    groups = group_units(unit_records)
+    by_sel: dict[tuple[str, str, str, str], list[tuple[str, list[Mapping[str, Any]]]]] = {}
+    for (test, scheme, kp, mode), recs in groups.items():
+        for name in {kp, _kind(recs)}:
+            by_sel.setdefault((test, scheme, name, mode), []).append((kp, recs))
+    out: list[dict[str, Any]] = []
+    tests_schemes = list(dict.fromkeys((k[0], k[1]) for k in groups))
+    for a, b in pairs:
+        for test, scheme in tests_schemes:
+            sides = [by_sel.get((test, scheme, name, m), []) for name in (a, b) for m in (mode_lo, mode_hi)]
+            if not all(sides):
+                continue
+            for (ka, alo), (ka2, ahi), (kb, blo), (kb2, bhi) in itertools.product(*sides):
+                if ka != ka2 or kb != kb2 or ka == kb:
+                    continue
+                what = f"{test} {scheme}: the {mode_hi}-{mode_lo} gap of {ka} -> {kb}"
+                t_alo, t_ahi, t_blo, t_bhi = _paired_tables(alo, ahi, blo, bhi, what=what)
+                ga, gb = t_ahi.ok - t_alo.ok, t_bhi.ok - t_blo.ok
+                base = {"test": test, "scheme": scheme, "statistic": "gap", "mode": f"{mode_hi}-{mode_lo}",
+                        "mode_a": mode_lo, "mode_b": mode_hi, "a": ka, "b": kb, "a_kind": _kind(alo),
+                        "b_kind": _kind(blo)}
+                for obj, cols in _selections(t_alo):
+                    c = bootstrap_ci(gb[:, cols] - ga[:, cols], n_boot, seed, level)
+                    out.append({**base, "obj_id": obj, "a_gap": float(ga[:, cols].mean()),
+                                "b_gap": float(gb[:, cols].mean()), "diff": c.mean, "ci95": [c.low, c.high],
+                                "seeds": list(t_alo.seeds), "n_instances": int(cols.sum())})
     return out
