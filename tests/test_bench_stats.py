@@ -114,7 +114,11 @@ def _oks(seed, p=(0.5, 0.6, 0.3), n=(40, 20, 30)):
 
 def test_pool_seeds_rows():
     recs = [_record(s, _oks(s), ar=0.4 + 0.2 * (s == 2)) for s in (2, 0)]
+    for r in recs:
+        for row in r["rows"]:
+            row.update(seed=r["seed"], unit=r["unit"])
     rows = pool_seeds(recs)
+    assert all("seed" not in r and r["unit"] is None for r in rows)  # differing strings: None
     assert [r["obj_id"] for r in rows] == ["all", "all_nosym", 1, 5, 10]
     allr, nosym = rows[0], rows[1]
     tab = outcome_table(recs)

@@ -229,6 +229,9 @@ def test_eval_poses_cli_writes_scores_table_and_curves(lmo_root, lmo, lmo_gt, tm
         assert scores[k] == 1.0
     assert set(scores["per_object"]) == {str(i) for i in lmo.obj_ids}
     assert scores["add_s"]["recall_0.1d"] == 1.0 and "errors_mm" not in scores["add_s"]
+    assert "per_target" not in scores["add_s"]  # the outcomes have their own file
+    outcomes = json.loads((out / "add_s_outcomes.json").read_text())
+    assert len(outcomes) == 8 and all(r["ok"] for r in outcomes)
     table = (out / "scores.md").read_text()
     assert "| 10 | 1 | 100.0 |" in table
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -255,7 +255,8 @@ def pool_seeds(unit_records: Sequence[Mapping[str, Any]], n_boot: int = 2000, se
     `rows` (its rows as in results.json: "all" + one per object), `instances` (its ADD(S) outcomes,
     keygnet.metrics.bop_score.add_s_outcomes) and `seed` (the training seed; None for a unit that trains nothing).
     Returns the rows "all", "all_nosym" (when any instance is scored with ADD) and one per object, each with
-    the keys of the per-seed rows (numbers averaged over seeds, equal values kept), `seeds` (sorted seeds pooled),
+    the keys of the per-seed rows (numbers averaged over seeds, equal values kept; other values that differ
+    between seeds: None; a row's own `seed` key dropped), `seeds` (sorted seeds pooled),
     `add_s` = mean ok over seeds x instances (fraction, as results.json) and `add_s_ci95` ([low, high] fractions,
     bootstrap_ci at `level` with `n_boot` and `seed`; None where the row has no instances).
     The "all_nosym" row pools the objects scored with ADD (not ADI): `objects` lists them; add_s and its interval
@@ -286,6 +287,7 @@ def pool_seeds(unit_records: Sequence[Mapping[str, Any]], n_boot: int = 2000, se
         if k == NOSYM:
             continue
         row = _mean_rows(per[k])
+        row.pop("seed", None)  # a row's own training seed, if it carries one: `seeds` lists them
         cols = np.ones(len(tab.keys), bool) if k == "all" else tab.obj_ids == int(k)
         ok = tab.ok[:, cols]
         row["add_s"] = float(ok.mean()) if ok.size else row.get("add_s")

@@ -82,18 +82,22 @@ def plot_curves(scores: dict[str, Any], path: str | Path, add_errors: dict[str, 
 
 
 def write_report(scores: dict[str, Any], out_dir: str | Path) -> dict[str, Path]:
-    """Write scores.json, scores.md, curves.png (and add_s_errors.json when present) into out_dir."""
+    """Write scores.json, scores.md, curves.png (and add_s_errors.json, add_s_outcomes.json when present) into
+    out_dir."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scores = dict(scores)
-    add_errors = None
+    add_errors = outcomes = None
     if "add_s" in scores:
         add = dict(scores["add_s"])
         add_errors = add.pop("errors_mm", None)
+        outcomes = add.pop("per_target", None)
         scores["add_s"] = add
     paths = {"scores": write_json(out / "scores.json", scores)}
     if add_errors is not None:
         paths["add_s_errors"] = write_json(out / "add_s_errors.json", add_errors, indent=None)
+    if outcomes is not None:
+        paths["add_s_outcomes"] = write_json(out / "add_s_outcomes.json", outcomes, indent=None)
     md = out / "scores.md"
     with atomic_path(md) as tmp:
         tmp.write_text(markdown_table(scores))
