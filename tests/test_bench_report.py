@@ -1,4 +1,4 @@
-"""The benchmark report with intervals: ADD(S) [95 %] cells, seeds, the non-symmetric pool, contrasts, the paper table."""
+"""The benchmark report with intervals: ADD(S) [95 %] cells, seeds, the non-symmetric pool, contrasts, paper table."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from keygnet.bench.report import (PAPER_LMO_ADD_S, contrasts_per_object_table, contrasts_table,
-                                  gap_contrasts_table, markdown_report, paper_claim_table, per_object_table, plot_add_per_object, plot_training_curves,
-                                  read_contrasts, summary_table, write_contrasts)
+from keygnet.bench.report import (PAPER_LMO_ADD_S, contrasts_per_object_table, contrasts_table, gap_contrasts_table,
+                                  markdown_report, paper_claim_table, per_object_table, plot_add_per_object,
+                                  plot_training_curves, read_contrasts, summary_table, write_contrasts)
 from keygnet.bench.stats import ContrastSpec, contrasts, gap_contrasts, pool_all
 
 

@@ -272,8 +272,9 @@ def paper_claim_table(rows: Sequence[Mapping[str, Any]], contrasts: Sequence[Map
         if g is not None:
             gg, gg_ci = g.get("diff"), g.get("ci95")
         ph, pl = paper["siso"][0] - paper["mimo"][0], paper["siso"][1] - paper["mimo"][1]
-        lines.append(f"| {name} | SISO − MIMO | {_with_ci(gh, gh_ci, signed=True)} | {_with_ci(gl, gl_ci, signed=True)} "
-                     f"| {_with_ci(gg, gg_ci, signed=True)} | {ph:+.1f} | {pl:+.1f} | {pl - ph:+.1f} |")
+        lines.append(f"| {name} | SISO − MIMO | {_with_ci(gh, gh_ci, signed=True)} | "
+                     f"{_with_ci(gl, gl_ci, signed=True)} | {_with_ci(gg, gg_ci, signed=True)} | "
+                     f"{ph:+.1f} | {pl:+.1f} | {pl - ph:+.1f} |")
     return "\n".join(head + lines) if lines else ""
 
 

@@ -376,8 +376,9 @@ def contrasts(unit_records: Sequence[Mapping[str, Any]], pairs: Sequence[Contras
     row), the rows for obj_id "all", "all_nosym" (instances scored with ADD; when any) and each object:
     {test, scheme, mode ("siso", or "siso-mimo" when the modes differ: b's minus a's), mode_a, mode_b, a, b
     (keypoint-set names), a_kind, b_kind, obj_id, a_add_s, b_add_s (fractions), diff (b_add_s - a_add_s),
-    ci95 ([low, high], paired_ci), statistic ("add_s"), seeds (the training seeds both units have), n_instances (the instances every
-    one of those seeds has in both units, the population of the "all" row; per object: that object's)}.
+    ci95 ([low, high], paired_ci), statistic ("add_s"), seeds (the training seeds both units have), n_instances
+    (the instances every one of those seeds has in both units, the population of the "all" row; per object: that
+    object's)}.
     Raises DataError when two units to compare share no seed or no instance.
     """
     specs = [p if isinstance(p, ContrastSpec) else ContrastSpec(*p) for p in pairs]
