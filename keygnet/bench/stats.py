@@ -89,8 +89,8 @@ def _replicates(tables: Sequence[np.ndarray], n_boot: int, seed: int) -> np.ndar
         cs = np.bincount((rows * S + si).ravel(), minlength=c * S).reshape(c, S).astype(np.float64)
         ci = np.bincount((rows * N + ii).ravel(), minlength=c * N).reshape(c, N).astype(np.float64)
         for k, t in enumerate(tables):
-            per_seed = t @ ci.T  # (S, c): each seed's resampled instance sum
-            out[start:start + c, k] = np.einsum("cs,sc->c", cs, per_seed) / (S * N)
+            per_seed = ci @ t.T  # (c, S): each seed's resampled instance sum
+            out[start:start + c, k] = (cs * per_seed).sum(axis=1) / (S * N)
     return out[:n_boot]
 
 
