@@ -46,6 +46,7 @@ VARIANTS: dict[str, dict] = {
     "smooth_l1": {"epochs": 64, "loss": "smooth_l1"},
     # a refiner (frame "pose"): votes predicted in the axes of the `base` network's pose, 2 passes
     "refiner": {"frame": "pose", "pose_noise_deg": 20.0, "_stage1": "base", "_iterations": 2},
+    "refiner45": {"frame": "pose", "pose_noise_deg": 45.0, "_stage1": "base", "_iterations": 4},
     "refiner4x": {"epochs": 64, "frame": "pose", "pose_noise_deg": 20.0, "_stage1": "steps4x", "_iterations": 2},
 }
 

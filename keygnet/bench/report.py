@@ -13,7 +13,7 @@ from ..pose.schemes import SCHEMES, get_scheme
 
 LMO_NAMES: dict[int, str] = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue",
                              12: "holepuncher"}
-KIND_ORDER = ("heuristic", "keygnet", "keygnet-shared", "optimize")
+KIND_ORDER = ("heuristic", "keygnet", "keygnet-shared", "keygnet-tight", "optimize")
 MODE_ORDER = ("siso", "mimo", "oracle")
 #: obj_id of the pooled row over the objects scored with ADD, not ADI (keygnet.bench.stats.NOSYM)
 NOSYM = "all_nosym"
@@ -233,11 +233,12 @@ def paper_claim_table(rows: Sequence[Mapping[str, Any]], contrasts: Sequence[Map
     otherwise from the rows without an interval. The gap row's third column is gap(learned) − gap(heuristic), with
     its interval where a gap contrast (statistic "gap", keygnet.bench.stats.gap_contrasts) is given."""
     contrasts = contrasts or []
+    # the main design's rows and contrasts (the confirming dedicated networks, "<set>/dedicated", have their own)
     pooled = {(r["scheme"], r.get("kind", r["keypoints"]), r["mode"]): r for r in rows
-              if r.get("test", "synth") == test and str(r["obj_id"]) == obj_id}
+              if r.get("test", "synth") == test and str(r["obj_id"]) == obj_id and r.get("design") != "confirm"}
     found = {}
     for c in contrasts:
-        if c.get("test", "synth") != test or str(c["obj_id"]) != obj_id:
+        if c.get("test", "synth") != test or str(c["obj_id"]) != obj_id or "/dedicated" in str(c["a"]):
             continue
         found[(c.get("statistic", "add_s"), c["scheme"], c.get("a_kind", c["a"]), c.get("b_kind", c["b"]),
                c.get("mode_a", c["mode"]), c.get("mode_b", c["mode"]))] = c

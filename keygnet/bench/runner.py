@@ -141,7 +141,7 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
     poses = estimate_poses(test, kps, rec, pcfg, model_points=model_points, progress=progress)
     stage1 = None
     if refine is not None:
-        stage1 = _finite(_score(ds, split, test, poses, preset, ()).get("add_s", {}).get("recall_0.1d"))
+        stage1 = _finite(_score(ds, split, test, poses, preset, ("mssd",)).get("add_s", {}).get("recall_0.1d"))
         for _ in range(preset.refiner_iterations):
             R = np.where(poses.ok[:, None, None], poses.R, np.eye(3)[None])
             prev = poses
@@ -307,46 +307,36 @@ def _instances(scores: Mapping[str, Any]) -> list[dict[str, Any]]:
     return add_s_outcomes(scores)
 
 
-def _group_key(rec: Mapping[str, Any]) -> tuple:
-    r = rec["rows"][0]
-    return (r.get("test", "synth"), r["scheme"], r["keypoints"], r["mode"])
-
-
 def pooled_rows(records: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """results.json rows: each (test, scheme, keypoints, mode) pooled over its training seeds (keygnet.bench.stats
-    .pool_seeds: means over seeds, `seeds`, `add_s_ci95`, and the `all_nosym` row)."""
-    from .stats import pool_seeds
+    .pool_all: means over seeds, `seeds`, `add_s_ci95`, and the `all_nosym` row); a pooled row keeps no seed and no
+    network name of its own."""
+    from .stats import pool_all
 
-    groups: dict[tuple, list] = {}
-    for rec in records:
-        groups.setdefault(_group_key(rec), []).append(rec)
-    rows: list[dict[str, Any]] = []
-    for recs in groups.values():
-        rows.extend(pool_seeds(recs))
+    rows = pool_all(records)
+    for r in rows:
+        r.pop("network", None)
     return rows
 
 
 def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> list[dict[str, Any]]:
-    """contrasts.json rows: per test, scheme, network mode and design, every net set against the heuristic (b − a,
-    paired over the instances and training seeds both have)."""
-    from .stats import contrasts
+    """contrasts.json rows: per test and scheme, every set against the heuristic in each mode (b − a), each set's
+    SISO − MIMO gap, and how each learned set changes that gap (paired over the instances and training seeds both
+    sides have); the confirming dedicated networks ("<set>/dedicated") against their own heuristic."""
+    from .stats import ContrastSpec, contrasts, gap_contrasts
 
     out: list[dict[str, Any]] = []
+    kinds = list(dict.fromkeys([*preset.net_sets, *preset.oracle_sets]))
     for scheme in preset.schemes:
-        heur = set_name(scheme, "heuristic")
+        recs = [r for r in records if r["rows"][0]["scheme"] == scheme]
         for suffix in ("", "/dedicated"):
-            pairs = [(heur + suffix, set_name(scheme, k) + suffix) for k in preset.net_sets if k != "heuristic"]
-            names = {n for p in pairs for n in p}
-            recs = [r for r in records if r["rows"][0]["scheme"] == scheme and r["rows"][0]["keypoints"] in names
-                    and r["rows"][0]["mode"] != "oracle"]
-            if pairs and recs:
-                out.extend(contrasts(recs, pairs))
+            names = [set_name(scheme, k) + suffix for k in kinds]
+            heur, learned = names[0], [n for n in names[1:]]
+            pairs: list = [(heur, n) for n in learned]
+            pairs += [ContrastSpec(n, n, "mimo", "siso") for n in names]
+            out += contrasts(recs, pairs)
+            out += gap_contrasts(recs, [(heur, n) for n in learned])
     return out
-
-
-def write_contrasts(out: Path, rows: list[dict[str, Any]]) -> Path:
-    """DIR/contrasts.json (atomic)."""
-    return write_json(out / "contrasts.json", rows)
 
 
 def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
@@ -377,7 +367,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     from ..pose.regressor import dataset_scale
     from ..pose.schemes import SCHEMES
     from ..pose.vote_targets import model_centres, scheme_keypoints
-    from .report import write_report
+    from .report import write_contrasts, write_report
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -492,8 +482,9 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     result = BenchResult(out, rows, computed=computed, trained=trained)
     write_json(out / "results.json", rows)
     result.paths["results.json"] = out / "results.json"
-    result.paths["contrasts.json"] = write_contrasts(out, bench_contrasts(records, preset))
-    result.paths.update(write_report(out, rows, preset, units_dir=udir))
+    con = bench_contrasts(records, preset)
+    result.paths["contrasts.json"] = write_contrasts(out, con)
+    result.paths.update(write_report(out, rows, preset, units_dir=udir, contrasts=con))
     log = out / "runs.jsonl"
     with open(log, "a") as f:
         f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "computed": computed, "trained": trained,
