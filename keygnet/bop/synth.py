@@ -20,7 +20,7 @@ import multiprocessing as mp
 import os
 import shutil
 import zlib
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable, NamedTuple, Sequence
 
@@ -36,6 +36,7 @@ from .dataset import BopDataset
 from .masks import calc_gt_masks, silhouette_outside
 from .models import ObjectModel, read_models_info
 from .render import Composite, InstanceRender, Renderer, projected_bbox
+from .sensor import SensorConfig, apply_sensor
 from .shapes import SHAPE_IDS, SHAPE_NAMES, make_shape
 from ..data import LMO_SAMPLE
 from .writer import bop_json_text, write_bop_json, write_ply
@@ -47,6 +48,8 @@ RGB_EXT = {"train_pbr": ".jpg"}
 DEFAULT_RGB_EXT = ".png"
 CONFIG_FILE = "synth_config.json"
 GENERATOR_VERSION = 1
+#: SynthConfig fields that synth_config.json holds only when they differ from these defaults
+_OPTIONAL_DEFAULTS: dict[str, Any] = {"sensor": None, "distractors": 0, "plane": False}
 
 
 def default_lmo_root() -> Path | None:
@@ -81,6 +84,9 @@ class SynthConfig:
     delta: float = 15.0  # visibility tolerance of the masks, mm
     jpg_quality: int = 95
     lmo_root: str | None = field(default=None, compare=False)  # where the LM-O models are (default: found)
+    sensor: SensorConfig | None = None  # a depth-sensor model applied to the stored depth (None: exact depth)
+    distractors: int = 0  # procedural shapes per image that are not GT, between the camera and the objects
+    plane: bool = False  # a textured wall behind the objects (stands on the table plane)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -109,11 +115,22 @@ class SynthConfig:
             raise ConfigError(f"depth_range {self.depth_range} must be increasing, positive and fit 16 bits")
         if len(self.K) != 9 or len(set(self.splits)) != len(self.splits) or not self.splits:
             raise ConfigError("K needs 9 numbers; splits must be distinct and not empty")
+        check_number("SynthConfig", "distractors", self.distractors, 0, 50, integer=True)
+        if not isinstance(self.plane, bool):
+            raise ConfigError(f"SynthConfig.plane = {self.plane!r}: must be True or False")
+        if self.sensor is not None and not isinstance(self.sensor, SensorConfig):
+            raise ConfigError(f"SynthConfig.sensor = {self.sensor!r}: must be a SensorConfig or None")
+        if self.sensor is not None and self.depth_noise > 0:
+            raise ConfigError(f"SynthConfig.depth_noise = {self.depth_noise!r} with a sensor: the sensor model has "
+                              "its own noise (SensorConfig.noise_a_mm, noise_b_per_mm); set depth_noise to 0")
 
     def to_json(self) -> dict[str, Any]:
         """The settings that determine the output (the LM-O location does not)."""
         d = asdict(self)
         d.pop("lmo_root")
+        for k, default in _OPTIONAL_DEFAULTS.items():  # left out at their defaults: older datasets still match
+            if d[k] == default:
+                d.pop(k)
         d["generator_version"] = GENERATOR_VERSION
         return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
@@ -396,6 +413,19 @@ def composite_boxes(renders: Sequence[InstanceRender], boxes: Sequence[tuple[int
     return Composite(depth, index)
 
 
+def _depth_raw(depth_mm: np.ndarray, depth_scale: float) -> np.ndarray:
+    """Depth (H, W) mm as stored: uint16 units of depth_scale mm, 0 where missing or out of the 16-bit range."""
+    raw = np.round(depth_mm / depth_scale)
+    raw[(raw < 0) | (raw > 65535) | ~np.isfinite(raw)] = 0
+    return raw.astype(np.uint16)
+
+
+def distractor_shapes(obj_ids: Sequence[int]) -> tuple[str, ...]:
+    """The procedural shapes that can serve as distractors in a dataset of these object ids: those not among them."""
+    ids = set(int(i) for i in obj_ids)
+    return tuple(n for n in SHAPE_NAMES if SHAPE_IDS[n] not in ids)
+
+
 @dataclass
 class ImageSample:
     """One generated image: pixels, camera, GT, masks and GT info."""
@@ -433,6 +463,93 @@ class Generator:
         self.pool = sorted(self.objs)
         self._layout_key = None
         self._layout: Layout | None = None
+        self.distractor_names = distractor_shapes(self.pool)
+        if cfg.distractors and not self.distractor_names:
+            raise ConfigError(f"SynthConfig.distractors = {cfg.distractors}: distractors are procedural shapes that "
+                              "are not GT objects, and this dataset holds all of them; select fewer shapes")
+        self._dist_objs: dict[str, _Obj] = {}
+        self._dist_renderer: Renderer | None = None
+        if cfg.distractors:
+            models = {SHAPE_IDS[n]: make_shape(n).model for n in self.distractor_names}
+            self._dist_renderer = Renderer(models)
+            self._dist_objs = {n: _prepare(models[SHAPE_IDS[n]]) for n in self.distractor_names}
+
+    def distractor_poses(self, split: str, scene_id: int, im_id: int,
+                         poses: Sequence[tuple[int, np.ndarray, np.ndarray]]) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        """Distractor shapes (name, R, t mm, camera frame) of an image, placed to occlude the GT objects.
+
+        Each one is put in front of a randomly chosen GT object, near its line of sight (a lateral offset of about
+        half the two radii), in the far half of the depth interval between the nearest allowed depth
+        (depth_range[0]) and the object, not within 4 mm of any GT object or earlier distractor; one that finds no
+        such place in 10 tries is left out. Its own random stream: the GT poses, camera and colours of an image do
+        not depend on the number of distractors."""
+        cfg = self.cfg
+        rng = _rng(cfg.seed, split, scene_id, im_id, 3)
+        gap = 4.0
+        trees = [cKDTree(self.objs[oid].samples @ R.T + t) for oid, R, t in poses]
+        centres = [R @ self.objs[oid].centre + t for oid, R, t in poses]
+        radii = [self.objs[oid].radius for oid, _, _ in poses]
+        out: list[tuple[str, np.ndarray, np.ndarray]] = []
+        for _ in range(cfg.distractors):
+            name = self.distractor_names[int(rng.integers(len(self.distractor_names)))]
+            o = self._dist_objs[name]
+            for _try in range(10):
+                R = random_rotations(1, rng)[0]
+                i = int(rng.integers(len(poses)))
+                off = rng.normal(0.0, 0.5 * (radii[i] + o.radius), 2)
+                u = rng.random()
+                c = centres[i]
+                z_lo, z_hi = cfg.depth_range[0] + o.radius, c[2] - radii[i] - o.radius - gap
+                if z_hi <= z_lo:
+                    continue
+                z = z_hi - 0.5 * u * (z_hi - z_lo)
+                centre = np.array([c[0] + off[0], c[1] + off[1], c[2]]) * (z / c[2])
+                t = centre - R @ o.centre
+                pts = o.samples @ R.T + t
+                if any(np.isfinite(tree.query(pts, k=1, distance_upper_bound=gap)[0]).any() for tree in trees):
+                    continue
+                out.append((name, R, t))
+                trees.append(cKDTree(pts))
+                break
+        return out
+
+    def wall(self, split: str, scene_id: int, im_id: int, lay: Layout, R_w2c: np.ndarray, t_w2c: np.ndarray,
+             xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A textured vertical wall behind the objects, seen from the camera: depth (H, W) mm (0: not seen) and
+        colour (H, W, 3) float32 in [0, 1].
+
+        The wall stands on the table plane (world z = 0, up to 1.5 m high), faces the camera horizontally and lies
+        30-250 mm behind the farthest object point (seen along that direction). Its own random stream."""
+        rng = _rng(self.cfg.seed, split, scene_id, im_id, 4)
+        cam_w = -R_w2c.T @ t_w2c
+        g = lay.table_centre
+        d = cam_w[:2] - g[:2]
+        d = d / max(float(np.linalg.norm(d)), 1e-9)
+        pts = np.concatenate([self.objs[i].samples @ R.T + t for i, R, t in zip(lay.obj_ids, lay.R, lay.t)])
+        behind = float(np.max(-(pts[:, :2] - g[:2]) @ d)) + rng.uniform(30.0, 250.0)
+        n_w = np.array([d[0], d[1], 0.0])
+        p0 = np.array([g[0], g[1], 0.0]) - behind * n_w
+        n_c = R_w2c @ n_w
+        denom = n_c[0] * xs + n_c[1] * ys + n_c[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = (n_c @ (R_w2c @ p0 + t_w2c)) / denom
+        depth[~(depth > 0)] = 0.0
+        up = R_w2c.T  # world direction of the camera-frame ray (x, y, 1): up @ (x, y, 1)
+        wz = cam_w[2] + depth * (up[2, 0] * xs + up[2, 1] * ys + up[2, 2])
+        e_h = np.array([-d[1], d[0]])
+        wh = (cam_w[:2] @ e_h) + depth * ((up[0, 0] * e_h[0] + up[1, 0] * e_h[1]) * xs
+                                          + (up[0, 1] * e_h[0] + up[1, 1] * e_h[1]) * ys
+                                          + (up[0, 2] * e_h[0] + up[1, 2] * e_h[1]))
+        depth[(wz < 0) | (wz > 1500.0)] = 0.0
+        T = _noise_texture(rng, 256, (3, 12, 48))
+        period = 800.0
+        tu = ((wh.astype(np.float32) / period) % 1.0) * (T.shape[1] - 1)
+        tv = ((wz.astype(np.float32) / period) % 1.0) * (T.shape[0] - 1)
+        tex = T[np.nan_to_num(tv).astype(np.int32), np.nan_to_num(tu).astype(np.int32)]
+        color = rng.uniform(0.3, 0.9, size=3).astype(np.float32)
+        shade = lay.ambient + (1.0 - lay.ambient) * max(float(lay.light_dir @ n_w), 0.0)
+        rgb = ((0.6 + 0.4 * tex) * np.float32(shade))[:, :, None] * color
+        return depth, rgb
 
     def layout(self, split: str, scene_id: int, im_id: int) -> Layout:
         """The object arrangement of an image (shared by views_per_layout consecutive images)."""
@@ -454,7 +571,17 @@ class Generator:
             poses.append((oid, R_w2c @ R, R_w2c @ t + t_w2c))
         renders = [self.renderer.render(oid, R, t, K, W, H) for oid, R, t in poses]
         boxes = [projected_bbox(self.objs[oid].vertices, R, t, K, W, H) or (0, 0, 0, 0) for oid, R, t in poses]
-        obj_depth, index = composite_boxes(renders, boxes, H, W)
+        # every rendered object: the GT instances first, then the distractors (not GT)
+        looks = [(self.objs[oid], R) for oid, R, _ in poses]
+        all_renders, all_boxes = renders, boxes
+        if cfg.distractors:
+            extra = self.distractor_poses(split, scene_id, im_id, poses)
+            assert self._dist_renderer is not None
+            all_renders = renders + [self._dist_renderer.render(SHAPE_IDS[n], R, t, K, W, H) for n, R, t in extra]
+            all_boxes = boxes + [projected_bbox(self._dist_objs[n].vertices, R, t, K, W, H) or (0, 0, 0, 0)
+                                 for n, R, t in extra]
+            looks += [(self._dist_objs[n], R) for n, R, _ in extra]
+        obj_depth, index = composite_boxes(all_renders, all_boxes, H, W)
         xs, ys = _pixel_grid(K.tobytes(), H, W)
 
         # table plane z = 0 (world) in the camera frame: n . X = n . p0, X = depth * (x, y, 1)
@@ -473,6 +600,10 @@ class Generator:
         on_table = (table_depth > 0) & (np.abs(lx) <= lay.table_half[0]) & (np.abs(ly) <= lay.table_half[1])
         is_obj = index >= 0
         on_table &= ~is_obj
+        if cfg.plane:
+            wall_depth, wall_rgb = self.wall(split, scene_id, im_id, lay, R_w2c, t_w2c, xs, ys)
+            on_wall = (wall_depth > 0) & ~is_obj & ~(on_table & (table_depth <= wall_depth))
+            on_table &= ~on_wall
 
         # shading: table and background over the whole frame (cheaper than masked gathers), objects in boxes
         l_c = R_w2c @ lay.light_dir
@@ -491,11 +622,12 @@ class Generator:
         table_rgb = level[:, :, None] * lay.table_color.astype(np.float32)
         bg_rgb = bgtex[:, :, None] * tint + np.float32(0.1)
         rgb = np.where(on_table[:, :, None], table_rgb, bg_rgb)
-        for i, (r, (oid, R, t), (x0, y0, x1, y1)) in enumerate(zip(renders, poses, boxes)):
+        if cfg.plane:
+            rgb = np.where(on_wall[:, :, None], wall_rgb, rgb)
+        for i, (r, (o, R), (x0, y0, x1, y1)) in enumerate(zip(all_renders, looks, all_boxes)):
             pix = index[y0:y1, x0:x1] == i
             if not pix.any():
                 continue
-            o = self.objs[oid]
             f = o.faces[r.tri[y0:y1, x0:x1][pix]]
             uv = r.bary[y0:y1, x0:x1][pix].astype(np.float64)
             w = np.stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)
@@ -514,16 +646,23 @@ class Generator:
 
         # depth as a sensor would store it
         depth = np.where(is_obj, obj_depth, np.where(on_table, table_depth, 0.0))
+        if cfg.plane:
+            depth = np.where(on_wall, wall_depth, depth)
         if cfg.depth_noise > 0:
             valid = depth > 0
             depth[valid] += rng.normal(0.0, cfg.depth_noise, size=int(valid.sum()))
-        raw = np.round(depth / cfg.depth_scale)
-        raw[(raw < 0) | (raw > 65535) | ~np.isfinite(raw)] = 0
-        depth_raw = raw.astype(np.uint16)
+        depth_raw = _depth_raw(depth, cfg.depth_scale)
         measured = depth_raw.astype(np.float64) * cfg.depth_scale
+        if cfg.sensor is not None:  # masks stay those of the clean depth (measured); the stored depth is sensed
+            sensed = apply_sensor(depth, rgb8, K, cfg.sensor, _rng(cfg.seed, split, scene_id, im_id, 2))
+            depth_raw = _depth_raw(sensed, cfg.depth_scale)
 
         outside = [silhouette_outside(self.renderer, oid, R, t, K, W, H) for oid, R, t in poses]
         masks = calc_gt_masks(renders, measured, K, cfg.delta, outside, boxes)
+        if cfg.sensor is not None:  # px_count_valid counts the silhouette pixels with stored (sensed) depth
+            has_depth = depth_raw > 0
+            for m in masks:
+                m.info = replace(m.info, px_count_valid=int(np.count_nonzero(m.mask & has_depth)))
         camera = {"cam_K": K.reshape(-1).tolist(), "cam_R_w2c": R_w2c.reshape(-1).tolist(),
                   "cam_t_w2c": t_w2c.reshape(-1).tolist(), "depth_scale": float(cfg.depth_scale)}
         gts = [{"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": t.reshape(-1).tolist(), "obj_id": int(oid)}
@@ -573,6 +712,8 @@ def _config_from_dict(d: dict) -> SynthConfig:
     for k in ("objects", "splits", "K", "depth_range", "elevation_deg"):
         if k in d:
             d[k] = tuple(d[k])
+    if isinstance(d.get("sensor"), dict):
+        d["sensor"] = SensorConfig(**d["sensor"])
     return SynthConfig(**d)
 
 
@@ -597,8 +738,8 @@ All settings: synth_config.json.
 * Objects per image: {cfg.min_objects}-{cfg.max_objects}, distinct, at {cfg.depth_range[0]:.0f}-{cfg.depth_range[1]:.0f} mm
 * Image size: {cfg.width} x {cfg.height}; fx {K[0, 0]}, fy {K[1, 1]}, cx {K[0, 2]}, cy {K[1, 2]}
 * Depth: 16-bit PNG, depth_scale {cfg.depth_scale} mm per unit, noise std {cfg.depth_noise} mm; 0 = no measurement
-* Visible masks: BOP rule with delta {cfg.delta} mm on the stored depth
-
+* Visible masks: BOP rule with delta {cfg.delta} mm on the {"clean (pre-sensor)" if cfg.sensor else "stored"} depth
+{_clutter_md(cfg)}
 ## Splits
 
 {splits}
@@ -608,6 +749,19 @@ All settings: synth_config.json.
 General information about the dataset format can be found in:
 https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md
 """
+
+
+def _clutter_md(cfg: SynthConfig) -> str:
+    """dataset_info.md lines on the sensor model and the clutter (none at the defaults)."""
+    lines = []
+    if cfg.sensor is not None:
+        fields = ", ".join(f"{k} {v}" for k, v in asdict(cfg.sensor).items())
+        lines.append(f"* Depth sensor model (keygnet.bop.sensor.SensorConfig): {fields}")
+    if cfg.distractors:
+        lines.append(f"* Distractors: up to {cfg.distractors} procedural shapes per image, not in scene_gt")
+    if cfg.plane:
+        lines.append("* A textured wall behind the objects")
+    return "".join(line + "\n" for line in lines)
 
 
 def _scene_complete(sdir: Path) -> bool:
@@ -639,6 +793,10 @@ def generate_dataset(out: str | Path, config: SynthConfig | None = None, workers
     selection = select_objects(cfg.objects, lmo_ids)
     if selection.lmo_ids and lmo_root is None:
         raise ConfigError("LM-O models requested but not found")
+    if cfg.distractors and not distractor_shapes(selection.obj_ids):
+        raise ConfigError(f"SynthConfig.distractors = {cfg.distractors} (--distractors): distractors are procedural "
+                          "shapes that are not GT objects, and every shape is selected; select fewer shapes "
+                          "(e.g. --objects lmo)")
     out.mkdir(parents=True, exist_ok=True)
     write_models(out, selection, lmo_root)
     K = cfg.K_matrix
