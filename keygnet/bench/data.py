@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ..bop.sensor import SensorConfig
 from ..bop.synth import SynthConfig, default_lmo_root, generate_dataset
 from ..errors import ConfigError
 from ..segments import SegmentConfig, SegmentSet, cached_segments
@@ -25,6 +26,33 @@ class DataConfig:
     objects: tuple[str, ...] = ("lmo",)
     test_scenes: int | None = None  # None: `scenes`; else the test split is generated apart (OUT/dataset_test)
     test_images: int | None = None  # None: `images`
+    # the test split only (then generated apart, OUT/dataset_test): a depth-sensor model (True: the default
+    # keygnet.bop.sensor.SensorConfig, or a SensorConfig) and distractor shapes per image; training stays clean
+    test_sensor: bool | SensorConfig = False
+    test_distractors: int = 0
+
+    def __post_init__(self) -> None:
+        from ..validation import check_number
+
+        if not isinstance(self.test_sensor, (bool, SensorConfig)):
+            raise ConfigError(f"DataConfig.test_sensor = {self.test_sensor!r}: must be True, False or a SensorConfig")
+        check_number("DataConfig", "test_distractors", self.test_distractors, 0, 50, integer=True)
+
+    @property
+    def test_sensor_config(self) -> SensorConfig | None:
+        """The test split's sensor model (None: exact depth)."""
+        if isinstance(self.test_sensor, SensorConfig):
+            return self.test_sensor
+        return SensorConfig() if self.test_sensor else None
+
+    def to_json(self) -> dict:
+        """JSON-able fields; the test-split sensor and distractors only when set (older records still match)."""
+        d = asdict(self)
+        if self.test_sensor is False:
+            d.pop("test_sensor")
+        if self.test_distractors == 0:
+            d.pop("test_distractors")
+        return d
 
 
 @dataclass
@@ -53,14 +81,19 @@ def prepare_data(out: str | Path, config: DataConfig, workers: int = 1, progress
     root = out / "dataset"
     common = dict(seed=config.seed, objects=config.objects, min_objects=config.min_objects,
                   max_objects=config.max_objects, depth_noise=config.depth_noise)
-    separate = config.test_scenes is not None or config.test_images is not None
+    separate = (config.test_scenes is not None or config.test_images is not None or bool(config.test_sensor)
+                or config.test_distractors > 0)
     if separate:
         test_root = out / "dataset_test"
+        sensor = config.test_sensor_config
+        test_common = {**common, "depth_noise": 0.0} if sensor is not None else common  # the sensor's own noise
         generate_dataset(root, SynthConfig(scenes=config.scenes, images=config.images, splits=("train_pbr",),
                                            **common), workers=workers, progress=progress)
         generate_dataset(test_root, SynthConfig(scenes=config.test_scenes or config.scenes,
                                                 images=config.test_images or config.images, splits=("test",),
-                                                **common), workers=workers, progress=progress)
+                                                sensor=sensor, distractors=config.test_distractors,
+                                                **test_common),
+                         workers=workers, progress=progress)
     else:
         test_root = root
         generate_dataset(root, SynthConfig(scenes=config.scenes, images=config.images, splits=("train_pbr", "test"),

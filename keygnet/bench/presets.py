@@ -63,7 +63,7 @@ class BenchPreset:
     def to_json(self) -> dict[str, Any]:
         """JSON-able settings (recorded in DIR/preset.json and checked on resume)."""
         d = asdict(self)
-        d["data"] = asdict(self.data)
+        d["data"] = self.data.to_json()
         return d
 
 

@@ -26,6 +26,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--depth-scale", type=float, default=0.1, help="mm per raw depth unit (default 0.1)")
     p.add_argument("--views-per-layout", type=int, default=1,
                    help="consecutive images of a scene that share one object arrangement (default 1)")
+    p.add_argument("--sensor", action="store_true",
+                   help="store the depth a Kinect-v1-like sensor would measure (keygnet.bop.sensor.SensorConfig "
+                        "defaults: noise growing with depth, disparity quantisation, missing depth at edges, grazing "
+                        "and dark surfaces); masks stay those of the exact depth")
+    p.add_argument("--distractors", type=int, default=0, metavar="N",
+                   help="N procedural shapes per image that are not GT objects, placed to occlude them (default 0; "
+                        "the shapes among --objects are not used)")
+    p.add_argument("--plane", action="store_true", help="a textured wall behind the objects")
     p.add_argument("--lmo-root", default=None, help="the LM-O sample with the real models (default: found)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--force", action="store_true", help="overwrite a folder made with other options")
@@ -36,6 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run `keygnet synth`."""
     from ..bop.dataset import BopDataset
+    from ..bop.sensor import SensorConfig
     from ..bop.synth import SynthConfig, generate_dataset
     from ..fileio import check_writable
 
@@ -43,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = SynthConfig(scenes=args.scenes, images=args.images, seed=args.seed, objects=tuple(args.objects),
                       splits=tuple(args.split_names), min_objects=args.min_objects, max_objects=args.max_objects,
                       depth_noise=args.depth_noise, depth_scale=args.depth_scale,
-                      views_per_layout=args.views_per_layout, lmo_root=args.lmo_root)
+                      views_per_layout=args.views_per_layout, lmo_root=args.lmo_root,
+                      sensor=SensorConfig() if args.sensor else None, distractors=args.distractors, plane=args.plane)
     out = generate_dataset(args.out, cfg, workers=args.workers, progress=not args.quiet, force=args.force)
     ds = BopDataset(out)
     print(f"wrote {out}: objects {', '.join(map(str, ds.obj_ids))}")
