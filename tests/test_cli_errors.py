@@ -103,6 +103,9 @@ CASES = {
     "synth-split-escapes": (["synth", "{out}/ds", "--split-names", "../escape", "--quiet"], ["--split-names", "../escape"]),
     "synth-scenes-0": (["synth", "{out}/ds", "--scenes", "0", "--quiet"], ["scenes", ">= 1"]),
     "synth-unwritable": (["synth", "{a_file}/ds", "--quiet"], ["not a folder"]),
+    "synth-distractors-negative": (["synth", "{out}/ds", "--distractors", "-1", "--quiet"], ["distractors = -1", "in [0, 50]"]),
+    "synth-distractors-no-shape-left": (["synth", "{out}/ds", "--objects", "shapes", "--distractors", "2", "--quiet"],
+                                        ["--distractors", "every shape"]),
     # masks
     "masks-empty-split": (["masks", "{bop_empty}", "--split", "test", "--quiet"], ["no scene folders"]),
     "masks-depth-size": (["masks", "{bop_depth}", "--split", "test", "--force", "--quiet"], ["depth is 40x30", "80x60"]),
