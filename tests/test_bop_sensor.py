@@ -253,3 +253,12 @@ def test_cli_synth_sensor_flags(tmp_path):
     assert rec["sensor"] == json.loads(json.dumps(SensorConfig().__dict__)) and rec["distractors"] == 1
     assert rec["plane"] is True
     assert "Depth sensor model" in (out / "dataset_info.md").read_text()
+
+
+def test_generator_with_config_gives_the_images_of_that_config(tmp_path):
+    cfg = SynthConfig(scenes=1, images=1, seed=4, objects=("1", "5"), splits=("test",), min_objects=2, max_objects=2)
+    root = generate_dataset(tmp_path / "w", cfg, progress=False)
+    other = SynthConfig(**{**cfg.__dict__, "sensor": SensorConfig(), "distractors": 1})
+    a = Generator(root, cfg).with_config(other).image("test", 0, 0)
+    b = Generator(root, other).image("test", 0, 0)
+    assert a.depth_raw.tobytes() == b.depth_raw.tobytes() and a.rgb.tobytes() == b.rgb.tobytes()

@@ -15,6 +15,7 @@ worker processes, and the same configuration gives the same bytes.
 
 from __future__ import annotations
 
+import copy
 import functools
 import multiprocessing as mp
 import os
@@ -470,9 +471,25 @@ class Generator:
         self._dist_objs: dict[str, _Obj] = {}
         self._dist_renderer: Renderer | None = None
         if cfg.distractors:
-            models = {SHAPE_IDS[n]: make_shape(n).model for n in self.distractor_names}
-            self._dist_renderer = Renderer(models)
-            self._dist_objs = {n: _prepare(models[SHAPE_IDS[n]]) for n in self.distractor_names}
+            self._prepare_distractors()
+
+    def _prepare_distractors(self) -> None:
+        models = {SHAPE_IDS[n]: make_shape(n).model for n in self.distractor_names}
+        self._dist_renderer = Renderer(models)
+        self._dist_objs = {n: _prepare(models[SHAPE_IDS[n]]) for n in self.distractor_names}
+
+    def with_config(self, cfg: SynthConfig) -> Generator:
+        """A generator of another configuration of the same dataset (same models): the prepared models and the
+        ray-casting scenes are shared, so images of several configurations cost no second start-up."""
+        if cfg.distractors and not self.distractor_names:
+            raise ConfigError(f"SynthConfig.distractors = {cfg.distractors}: no procedural shape is left to serve "
+                              "as a distractor in this dataset")
+        g = copy.copy(self)
+        g.cfg = cfg
+        g._layout_key, g._layout = None, None
+        if cfg.distractors and not g._dist_objs:
+            g._prepare_distractors()
+        return g
 
     def distractor_poses(self, split: str, scene_id: int, im_id: int,
                          poses: Sequence[tuple[int, np.ndarray, np.ndarray]]) -> list[tuple[str, np.ndarray, np.ndarray]]:
