@@ -9,6 +9,15 @@ pixel noise; depth is the exact ray-cast depth (optionally with Gaussian noise),
 ``depth_scale`` mm per unit; pixels that see neither an object nor the table have depth 0. Masks and
 scene_gt_info.json are derived from the stored depth with BOP's rule (keygnet.bop.masks).
 
+Optional clutter and sensor effects (all off by default, and then the output is byte for byte what it was before
+they existed): ``distractors`` procedural shapes per image that are not GT (in rgb and depth, not in scene_gt),
+placed between the camera and the GT objects so they occlude them; ``plane``, a textured wall behind the
+objects; ``sensor``, a depth-sensor model (keygnet.bop.sensor: noise growing with depth, disparity
+quantisation, missing depth) applied to the stored depth. With a sensor, the masks (and visib_fract) come from
+the exact depth, as a dataset's GT masks come from its GT models rather than from its sensor, while
+px_count_valid counts the silhouette pixels that keep a stored depth; segments read the stored depth, so the
+pixels the sensor lost give no point.
+
 Everything random derives from (seed, split, scene, image), so the output does not depend on the number of
 worker processes, and the same configuration gives the same bytes.
 """
@@ -491,14 +500,14 @@ class Generator:
             g._prepare_distractors()
         return g
 
-    def distractor_poses(self, split: str, scene_id: int, im_id: int,
-                         poses: Sequence[tuple[int, np.ndarray, np.ndarray]]) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    def distractor_poses(self, split: str, scene_id: int, im_id: int, poses: Sequence[tuple[int, np.ndarray, np.ndarray]],
+                         camera: CameraPose) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """Distractor shapes (name, R, t mm, camera frame) of an image, placed to occlude the GT objects.
 
         Each one is put in front of a randomly chosen GT object, near its line of sight (a lateral offset of about
         half the two radii), in the far half of the depth interval between the nearest allowed depth
-        (depth_range[0]) and the object, not within 4 mm of any GT object or earlier distractor; one that finds no
-        such place in 10 tries is left out. Its own random stream: the GT poses, camera and colours of an image do
+        (depth_range[0]) and the object, above the table plane, not within 4 mm of any GT object or earlier
+        distractor; one that finds no such place in 10 tries is left out. camera: the image's world-to-camera pose. Its own random stream: the GT poses, camera and colours of an image do
         not depend on the number of distractors."""
         cfg = self.cfg
         rng = _rng(cfg.seed, split, scene_id, im_id, 3)
@@ -523,6 +532,8 @@ class Generator:
                 centre = np.array([c[0] + off[0], c[1] + off[1], c[2]]) * (z / c[2])
                 t = centre - R @ o.centre
                 pts = o.samples @ R.T + t
+                if float(((o.vertices @ R.T + t - camera.t) @ camera.R[:, 2]).min()) < 1.0:  # world z: under the table
+                    continue
                 if any(np.isfinite(tree.query(pts, k=1, distance_upper_bound=gap)[0]).any() for tree in trees):
                     continue
                 out.append((name, R, t))
@@ -592,7 +603,7 @@ class Generator:
         looks = [(self.objs[oid], R) for oid, R, _ in poses]
         all_renders, all_boxes = renders, boxes
         if cfg.distractors:
-            extra = self.distractor_poses(split, scene_id, im_id, poses)
+            extra = self.distractor_poses(split, scene_id, im_id, poses, CameraPose(R_w2c, t_w2c))
             assert self._dist_renderer is not None
             all_renders = renders + [self._dist_renderer.render(SHAPE_IDS[n], R, t, K, W, H) for n, R, t in extra]
             all_boxes = boxes + [projected_bbox(self._dist_objs[n].vertices, R, t, K, W, H) or (0, 0, 0, 0)
