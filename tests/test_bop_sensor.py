@@ -262,3 +262,24 @@ def test_generator_with_config_gives_the_images_of_that_config(tmp_path):
     a = Generator(root, cfg).with_config(other).image("test", 0, 0)
     b = Generator(root, other).image("test", 0, 0)
     assert a.depth_raw.tobytes() == b.depth_raw.tobytes() and a.rgb.tobytes() == b.rgb.tobytes()
+
+
+def test_bench_data_degrades_the_test_split_only(tmp_path):
+    from dataclasses import replace
+
+    from keygnet.bench import DataConfig, get_preset, prepare_data
+
+    assert "test_sensor" not in get_preset("tiny").to_json()["data"]  # older preset.json records still match
+    with pytest.raises(ConfigError, match="DataConfig.test_distractors"):
+        DataConfig(test_distractors=-1)
+    cfg = DataConfig(scenes=1, images=1, objects=("1", "5"), points=32, min_visible=50, min_objects=2,
+                     max_objects=2, depth_noise=1.0, test_sensor=True, test_distractors=1)
+    assert replace(cfg, test_sensor=SensorConfig(edge_px=1)).test_sensor_config == SensorConfig(edge_px=1)
+    data = prepare_data(tmp_path / "b", cfg, progress=False)
+    train = json.loads((data.root / "synth_config.json").read_text())
+    test = json.loads((data.test_dataset_root / "synth_config.json").read_text())
+    assert data.test_dataset_root != data.root
+    assert "sensor" not in train and "distractors" not in train and train["depth_noise"] == 1.0
+    assert test["sensor"] == json.loads(json.dumps(SensorConfig().__dict__)) and test["distractors"] == 1
+    assert test["depth_noise"] == 0.0
+    assert len(data.train) and len(data.test)
