@@ -248,7 +248,8 @@ def test_cli_synth_sensor_flags(tmp_path):
 
     out = tmp_path / "cli"
     assert main(["synth", str(out), "--scenes", "1", "--images", "1", "--objects", "1", "5", "--split-names",
-                 "test", "--sensor", "--distractors", "1", "--plane", "--quiet", "--min-objects", "2", "--max-objects", "2"]) == 0
+                 "test", "--sensor", "--distractors", "1", "--plane", "--quiet", "--min-objects", "2",
+                 "--max-objects", "2"]) == 0
     rec = json.loads((out / "synth_config.json").read_text())
     assert rec["sensor"] == json.loads(json.dumps(SensorConfig().__dict__)) and rec["distractors"] == 1
     assert rec["plane"] is True

@@ -103,7 +103,8 @@ CASES = {
     "synth-split-escapes": (["synth", "{out}/ds", "--split-names", "../escape", "--quiet"], ["--split-names", "../escape"]),
     "synth-scenes-0": (["synth", "{out}/ds", "--scenes", "0", "--quiet"], ["scenes", ">= 1"]),
     "synth-unwritable": (["synth", "{a_file}/ds", "--quiet"], ["not a folder"]),
-    "synth-distractors-negative": (["synth", "{out}/ds", "--distractors", "-1", "--quiet"], ["distractors = -1", "in [0, 50]"]),
+    "synth-distractors-negative": (["synth", "{out}/ds", "--distractors", "-1", "--quiet"],
+                                   ["distractors = -1", "in [0, 50]"]),
     "synth-distractors-no-shape-left": (["synth", "{out}/ds", "--objects", "shapes", "--distractors", "2", "--quiet"],
                                         ["--distractors", "every shape"]),
     # masks

@@ -500,15 +500,17 @@ class Generator:
             g._prepare_distractors()
         return g
 
-    def distractor_poses(self, split: str, scene_id: int, im_id: int, poses: Sequence[tuple[int, np.ndarray, np.ndarray]],
+    def distractor_poses(self, split: str, scene_id: int, im_id: int,
+                         poses: Sequence[tuple[int, np.ndarray, np.ndarray]],
                          camera: CameraPose) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """Distractor shapes (name, R, t mm, camera frame) of an image, placed to occlude the GT objects.
 
         Each one is put in front of a randomly chosen GT object, near its line of sight (a lateral offset of about
         half the two radii), in the far half of the depth interval between the nearest allowed depth
         (depth_range[0]) and the object, above the table plane, not within 4 mm of any GT object or earlier
-        distractor; one that finds no such place in 10 tries is left out. camera: the image's world-to-camera pose. Its own random stream: the GT poses, camera and colours of an image do
-        not depend on the number of distractors."""
+        distractor; one that finds no such place in 10 tries is left out. poses: the GT instances (obj_id, R, t mm,
+        camera frame); camera: the image's world-to-camera pose. Its own random stream: the GT poses, camera and
+        colours of an image do not depend on the number of distractors."""
         cfg = self.cfg
         rng = _rng(cfg.seed, split, scene_id, im_id, 3)
         gap = 4.0
