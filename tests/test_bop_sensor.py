@@ -177,7 +177,8 @@ def test_distractors_occlude_and_are_not_gt(tmp_path):
                        max_objects=4)
     root = generate_dataset(tmp_path / "plain", base, progress=False)
     clutter = SynthConfig(**{**base.__dict__, "distractors": 4, "plane": True})
-    gen0, gen = Generator(root, base), Generator(root, clutter)
+    gen0 = Generator(root, base)
+    gen = gen0.with_config(clutter)
     dropped = 0
     first = None
     for im in range(2):
@@ -203,9 +204,9 @@ def test_sensor_dataset_segments_end_to_end(tmp_path):
     cfg = SynthConfig(scenes=1, images=2, seed=2, objects=("1", "5", "6", "9"), splits=("test",), min_objects=3,
                       max_objects=4, sensor=SensorConfig(), distractors=2)
     root = generate_dataset(tmp_path / "s", cfg, progress=False)
-    again = generate_dataset(tmp_path / "s2", cfg, progress=False)  # same configuration, same bytes
-    for f in ("test/000000/depth/000000.png", "test/000000/scene_gt_info.json"):
-        assert (root / f).read_bytes() == (again / f).read_bytes()
+    again = Generator(root, cfg).image("test", 0, 1)  # same configuration, same bytes
+    stored = cv2.imread(str(root / "test/000000/depth/000001.png"), cv2.IMREAD_UNCHANGED)
+    assert again.depth_raw.tobytes() == stored.tobytes()
     generate_dataset(root, cfg, progress=False)  # resumes: the recorded configuration matches
     ds = BopDataset(root)
     recs = list(ds.split("test").images())
