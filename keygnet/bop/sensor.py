@@ -23,7 +23,7 @@
        probability `dark_drop` (a dark surface returns little of the projected pattern).
 
 Every random choice comes from the Generator passed in, in a fixed order (jitter when on, noise, edge draws, dark
-draws, each a full (H, W) field), so the same seed gives the same bytes. Pure numpy (and OpenCV's dilation).
+draws, each a full (H, W) field), so the same seed gives the same bytes. Pure numpy, vectorised.
 """
 
 from __future__ import annotations
@@ -31,7 +31,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 #: Rec. 601 luma weights of R, G, B.
@@ -103,9 +102,16 @@ def depth_edges(depth_mm: np.ndarray, jump_mm: float, px: int) -> np.ndarray:
     near[:, :-1] |= jx
     near[1:] |= jy
     near[:-1] |= jy
-    if px > 1:
-        kernel = np.ones((2 * px - 1, 2 * px - 1), np.uint8)
-        near = cv2.dilate(near.astype(np.uint8), kernel).astype(bool)
+    for axis in (1, 0):  # a square dilation, separable: px - 1 shifts each way along columns, then rows
+        grown = near.copy()
+        for step in range(1, px):
+            if axis == 1:
+                grown[:, step:] |= near[:, :-step]
+                grown[:, :-step] |= near[:, step:]
+            else:
+                grown[step:] |= near[:-step]
+                grown[:-step] |= near[step:]
+        near = grown
     return near
 
 
