@@ -9,6 +9,9 @@ RCVPose corners for radial: the heuristic set of the scheme), then on the synthe
   mean radius error; vector: the angle of the mean unit-vector error is not a distance, so none is given);
 - the voted keypoint error (mm) and the pooled ADD(S) (< 0.1 d, ADI for the symmetric objects) of the poses.
 
+The test scenes are the bench's without its sensor model and distractors (as clean as the training scenes), so the
+table isolates the estimator.
+
 Usage (from the repository root; the data are generated once into OUT/data, each variant trains into OUT/<name>):
 
     python experiments/estimator_study.py --scheme offset --mode mimo --variants base steps4x
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 import sys
 import time
 from pathlib import Path
@@ -79,6 +83,8 @@ def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed
 
     torch.set_num_threads(threads)
     preset = PRESETS["small"]
+    # the bench small data; the test scenes without its sensor model and distractors (clean, like training)
+    preset = replace(preset, data=replace(preset.data, test_sensor=False, test_distractors=0))
     data = prepare_data(out / "data", preset.data, progress=True)
     ds = BopDataset(data.root)
     obj_ids = sorted(int(o) for o in data.train.object_ids)

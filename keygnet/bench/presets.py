@@ -106,7 +106,7 @@ class BenchPreset:
         return d
 
 
-_REG_CPU = dict(frame="pca", target_norm="scale", train_points=256, batch_size=32, lr=3e-3, precision="bfloat16",
+_REG_CPU = dict(frame="pca", target_norm="scale", train_points=256, batch_size=32, lr=3e-3, precision="float32",
                 epochs=20)
 
 PRESETS: dict[str, BenchPreset] = {
@@ -126,7 +126,9 @@ PRESETS: dict[str, BenchPreset] = {
     # this 2-core machine: all 8 LM-O objects, one training seed, < 90 minutes
     "small": BenchPreset(
         name="small",
-        data=DataConfig(scenes=20, images=25, points=512, min_objects=4, max_objects=6, test_scenes=4, test_images=15),
+        # test scenes through the depth-sensor model, with 2 distractor shapes per image (train stays clean)
+        data=DataConfig(scenes=20, images=25, points=512, min_objects=4, max_objects=6, test_scenes=4, test_images=15,
+                        test_sensor=True, test_distractors=2),
         net_sets=("heuristic", "keygnet", "keygnet-tight", "optimize"),
         # 12 epochs: the cpu preset's alpha/beta swap at epoch 8 is reached (4 epochs after it)
         keygnet=dict(epochs=12, batch_size=16, points=256),
