@@ -3,6 +3,7 @@
     keygnet pose-train --segments TRAIN.npz --keypoints KP.json --scheme offset --mode mimo --out RUN
     keygnet pose-estimate --segments TEST.npz --regressor RUN/regressor.pt --out est.csv
     keygnet pose-estimate --segments TEST.npz --keypoints KP.json --scheme radial --oracle --noise-mm 1 --out est.csv
+    keygnet pose-estimate --segments TEST.npz --regressor RUN/regressor.pt --icp --out est.csv
     keygnet eval-poses est.csv --dataset ROOT --split test --out SCORES
 """
 
@@ -55,7 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Votes from a trained regressor (--regressor) or from the GT oracle (--oracle, "
                                    "with noise growing with the voter-keypoint distance and outliers), then voting "
                                    "(radial: shell accumulator + trilateration; offset: MeanShift; vector: RANSAC) "
-                                   "and Kabsch (3D) or PnP (2D). Writes OUT (BOP CSV) and OUT.json (keypoint errors).")
+                                   "and Kabsch (3D) or PnP (2D); radial poses refined on all radii (--no-radial-lsq: "
+                                   "not), any pose by point-to-plane ICP with --icp. Writes OUT (BOP CSV) and "
+                                   "OUT.json (keypoint errors).")
     _add_common(q)
     src = q.add_mutually_exclusive_group(required=True)
     src.add_argument("--regressor", type=Path, help="trained regressor (RUN/regressor.pt)")
@@ -72,6 +75,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--hypotheses", type=int, default=128, help="vector: RANSAC hypotheses per round")
     q.add_argument("--inlier-cos", type=float, default=0.99, help="vector: inlier test cos > this")
     q.add_argument("--pnp", choices=("epnp", "ransac"), default="epnp", help="vector: PnP solver")
+    q.add_argument("--no-radial-lsq", action="store_true",
+                   help="radial: keep the Kabsch pose of the voted keypoints (default: refine it by a robust least "
+                        "squares on all radii)")
+    q.add_argument("--icp", action="store_true",
+                   help="refine every pose by point-to-plane ICP of the eval model (2000 seeded surface samples) "
+                        "onto the segment")
     q.add_argument("--device", default="cpu", help="regressor device")
     q.set_defaults(func=run_estimate)
 
@@ -151,7 +160,8 @@ def run_estimate(args: argparse.Namespace) -> int:
     from ..fileio import check_writable, write_json
     from ..pose.fitting import PnPConfig
     from ..pose.oracle import OracleConfig, OracleVotes
-    from ..pose.pipeline import PipelineConfig, estimate_poses, tiebreak_model_points
+    from ..pose.pipeline import PipelineConfig, estimate_poses, icp_model_points, tiebreak_model_points
+    from ..pose.refine import RefineConfig
     from ..pose.regressor import VoteRegressor
     from ..pose.schemes import get_scheme
     from ..pose.vote_accumulation import OffsetConfig, RadialConfig, VectorConfig, VotingConfig
@@ -184,15 +194,20 @@ def run_estimate(args: argparse.Namespace) -> int:
     missing = sorted(set(seg.object_ids) - set(kps))
     if missing:
         raise ConfigError(f"no keypoints for objects {missing} of the segments")
-    config = PipelineConfig(scheme=scheme, voting=voting, pnp=PnPConfig(method=args.pnp, seed=args.seed))
+    config = PipelineConfig(scheme=scheme, voting=voting, pnp=PnPConfig(method=args.pnp, seed=args.seed),
+                            refine=RefineConfig(radial_lsq=not args.no_radial_lsq, icp=bool(args.icp)))
     model_points = tiebreak_model_points(ds, seg.object_ids, seed=args.seed) \
         if get_scheme(scheme).uses_model_points else None
-    res = estimate_poses(seg, kps, source, config, model_points=model_points, progress=not args.no_progress)
+    icp_models = icp_model_points(ds, seg.object_ids, seed=args.seed) if args.icp else None
+    res = estimate_poses(seg, kps, source, config, model_points=model_points, progress=not args.no_progress,
+                         icp_models=icp_models)
     res.write_bop_csv(args.out)
     per_obj = {str(o): float(np.nanmean(res.kp_err_mm[res.obj_ids == o])) for o in seg.object_ids}
     summary = res.summary()
+    refined = {k: int(v.sum()) for k, v in res.refined.items()}
     write_json(args.out.with_suffix(".json"), {"scheme": scheme, "summary": summary, "kp_err_mm_per_object": per_obj,
-                                               "source": "regressor" if args.regressor else "oracle"})
+                                               "source": "regressor" if args.regressor else "oracle",
+                                               "refined_segments": refined})
     print(f"{scheme}: {int(summary['segments'])} segments, {summary['ok']:.1%} with a pose, mean keypoint error "
           f"{summary['kp_err_mm']:.2f} mm, {summary['vote_s'] * 1000:.0f} ms voting per segment")
     print(f"wrote {args.out} (score it with `keygnet eval-poses {args.out} --dataset {ds.root} --split ...`)")

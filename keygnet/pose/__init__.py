@@ -8,6 +8,7 @@ Modules, in the order data flows through them:
 - `oracle`: GT votes + distance-dependent noise + outliers, in place of the network;
 - `vote_accumulation`: votes -> keypoints: radial shell accumulator + trilateration, offset MeanShift, vector RANSAC;
 - `fitting`: Kabsch/Horn and PnP;
+- `refine`: pose refinement: the radial robust least squares on all radii, point-to-plane ICP;
 - `pipeline`: segments + vote source + voting -> poses, keypoint errors, BOP results CSV.
 
 The main names are importable from here (lazily, so `keygnet.pose.fitting` does not pull in torch).
@@ -34,7 +35,8 @@ _EXPORTS = {
     "time_to_error": "regressor", "constant_baseline_error": "regressor",
     "scheme_keypoints": "vote_targets", "model_centres": "vote_targets",
     "PipelineConfig": "pipeline", "PoseResults": "pipeline", "estimate_poses": "pipeline",
-    "tiebreak_model_points": "pipeline",
+    "tiebreak_model_points": "pipeline", "icp_model_points": "pipeline",
+    "RefineConfig": "refine", "Refined": "refine", "refine_radial_pose": "refine", "icp_point_to_plane": "refine",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -6,7 +6,10 @@ camera-frame points (the measurement) are restored with the GT pose, and nothing
 estimator (the oracle vote source reads the GT on purpose).
 
 Pose from the voted keypoints: Kabsch/Horn (proper rotation) on the 3D keypoints for radial and offset votes,
-PnP (EPnP + Levenberg-Marquardt, or RANSAC) on the 2D keypoints for vector votes.
+PnP (EPnP + Levenberg-Marquardt, or RANSAC) on the 2D keypoints for vector votes. Then the refinement of
+`PipelineConfig.refine` (keygnet.pose.refine): the scheme's own (`Scheme.refine_pose`; radial: the robust least
+squares of the pose on all radii, on by default, so the radial pose fit is trilateration + Kabsch + that), then,
+when asked for (`RefineConfig.icp`, with the models' points and normals), point-to-plane ICP for any scheme.
 
 Keypoint error: radial/offset, the distance (mm) between each voted keypoint and the GT-posed keypoint; vector,
 the pixel distance (kp_err_px) and, in mm, the distance between the GT-posed keypoint and the voted pixel's ray
@@ -26,6 +29,7 @@ from ..errors import ConfigError
 from ..metrics.results import PoseEstimate, write_results
 from ..segments import SegmentSet
 from .fitting import PnPConfig
+from .refine import RefineConfig, icp_point_to_plane
 from .schemes import KeypointErrors, PoseFit, Scheme, get_scheme
 from .vote_targets import gt_keypoints_camera, segment_points_camera, stack_keypoints
 from .vote_accumulation import VotedKeypoints, VotingConfig
@@ -43,15 +47,19 @@ class VoteSource(Protocol):
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """How votes become poses: the scheme, its voting settings, PnP settings, and the radial mirror tie-break."""
+    """How votes become poses: the scheme, its voting settings, PnP settings, the radial mirror tie-break, and the
+    pose refinement (radial least squares on by default, ICP off)."""
 
     scheme: str = "offset"
     voting: VotingConfig = VotingConfig()
     pnp: PnPConfig = PnPConfig()
     surface_check: bool = True  # radial: break mirror ties by the segment's fit to the posed model (model points)
+    refine: RefineConfig = RefineConfig()
 
     def __post_init__(self) -> None:
         get_scheme(self.scheme)
+        if not isinstance(self.refine, RefineConfig):
+            raise ConfigError(f"PipelineConfig.refine = {self.refine!r}: must be a keygnet.pose.refine.RefineConfig")
 
 
 def vote_keypoints(scheme: str | Scheme, points_cam: np.ndarray, votes: np.ndarray, K: np.ndarray,
@@ -92,8 +100,11 @@ class PoseResults:
     kp_err_mm: np.ndarray  # (S, K)
     kp_err_px: np.ndarray  # (S, K), NaN for radial/offset
     predict_s: np.ndarray  # (S,) vote prediction time (the network's share, or the oracle's)
-    vote_s: np.ndarray  # (S,) voting + fitting time
+    vote_s: np.ndarray  # (S,) voting + fitting (+ refinement) time
     meta: dict[str, Any] = field(default_factory=dict)
+    #: which refinement gave each segment's pose: "scheme" (Scheme.refine_pose, e.g. the radial least squares) and
+    #: "icp", (S,) bool each (False where it was off, failed, or the segment had no pose); keypoints stay the voted
+    refined: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(len(self.obj_ids))
@@ -146,18 +157,50 @@ def tiebreak_model_points(dataset: Any, obj_ids: Sequence[int], n: int = 2000, s
     return out
 
 
+def icp_model_points(dataset: Any, obj_ids: Sequence[int], n: int = 2000, seed: int = 0) -> dict[int, np.ndarray]:
+    """The models of point-to-plane ICP: n area-uniform samples of each eval mesh with their face normals, (V, 6)
+    = [x, y, z mm, nx, ny, nz] model frame per object (`trimesh.sample.sample_surface`, seeded by (seed, obj_id):
+    same seed, same points).
+
+    dataset: a keygnet.bop.dataset.BopDataset (its `model(obj_id, eval=True)` vertices and faces).
+    """
+    import trimesh
+
+    if n < 1:
+        raise ConfigError(f"ICP model points n must be >= 1, got {n}")
+    out = {}
+    for o in obj_ids:
+        m = dataset.model(int(o), eval=True)
+        mesh = trimesh.Trimesh(np.asarray(m.vertices, float), np.asarray(m.faces), process=False)
+        pts, face = trimesh.sample.sample_surface(mesh, int(n), seed=np.random.default_rng([seed, int(o)]))
+        out[int(o)] = np.hstack([np.asarray(pts, float), np.asarray(mesh.face_normals, float)[face]])
+    return out
+
+
 def estimate_poses(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], source: VoteSource,
                    config: PipelineConfig = PipelineConfig(), model_points: Mapping[int, np.ndarray] | None = None,
-                   progress: bool = False) -> PoseResults:
+                   progress: bool = False, icp_models: Mapping[int, np.ndarray] | None = None) -> PoseResults:
     """Poses of every segment from the votes of `source` (regressor or oracle) for the model keypoints (K, 3) mm per object.
 
     keypoints must be the ones `source` votes for (with the centre where the anchor adds it: `scheme_keypoints`).
     model_points {obj_id: (V, 3) mm} enable the radial mirror tie-break by surface fit (config.surface_check).
+    icp_models {obj_id: (V, 6) points mm + unit normals, model frame} (`icp_model_points`) are needed for every
+    object when config.refine.icp. The keypoint errors are those of the voted keypoints, refined or not.
     """
     scheme = config.scheme
     sch = get_scheme(scheme)
     if getattr(source, "scheme", scheme) != scheme:
         raise ValueError(f"the vote source predicts {source.scheme!r} votes but the pipeline votes {scheme!r}")
+    rc = config.refine
+    if rc.icp:
+        if icp_models is None:
+            raise ConfigError("RefineConfig.icp = True needs icp_models (model points + normals per object)")
+        lacking = sorted({int(o) for o in segments.obj_ids} - {int(o) for o in icp_models})
+        if lacking:
+            raise ConfigError(f"RefineConfig.icp = True: no ICP model points for objects {lacking}")
+        for o, m in icp_models.items():
+            if np.ndim(m) != 2 or np.shape(m)[1] != 6 or len(m) < 3:
+                raise ValueError(f"icp_models[{o}] must be (V, 6) points + normals with V >= 3, got {np.shape(m)}")
     S = len(segments)
     t0 = time.perf_counter()
     votes = source.predict(segments, keypoints)
@@ -175,6 +218,8 @@ def estimate_poses(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], so
     err_mm = np.full((S, Kn), np.nan)
     err_px = np.full((S, Kn), np.nan)
     vote_s = np.zeros(S)
+    by_scheme = np.zeros(S, bool)
+    by_icp = np.zeros(S, bool)
     from tqdm import tqdm
 
     for s in tqdm(range(S), desc=f"voting {scheme}", unit="seg", disable=not progress):
@@ -184,10 +229,20 @@ def estimate_poses(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], so
             mp = model_points.get(int(segments.obj_ids[s]))
         vk = sch.vote(pts[s], votes[s], segments.K[s], kp_model[s], config.voting, mp)
         R[s], t[s], ok[s] = sch.fit_pose(vk.keypoints, kp_model[s], segments.K[s], config.pnp)
+        if ok[s]:
+            ref = sch.refine_pose(pts[s], votes[s], kp_model[s], R[s], t[s], rc)
+            if ref is not None and ref.ok:
+                R[s], t[s], by_scheme[s] = ref.R, ref.t, True
+            if rc.icp:
+                model = np.asarray(icp_models[int(segments.obj_ids[s])], np.float64)
+                ref = icp_point_to_plane(pts[s], model[:, :3], model[:, 3:6], R[s], t[s], rc)
+                if ref.ok:
+                    R[s], t[s], by_icp[s] = ref.R, ref.t, True
         vote_s[s] = time.perf_counter() - t1
         voted[s] = vk.keypoints
         score[s] = float(np.mean(vk.support))
         err_mm[s], err_px[s] = sch.keypoint_errors(vk.keypoints, kp_gt[s], segments.K[s])
     return PoseResults(scheme, segments.scene_ids.copy(), segments.im_ids.copy(), segments.obj_ids.copy(),
                        segments.gt_ids.copy(), R, t, ok, score, voted, kp_gt, err_mm, err_px,
-                       np.full(S, predict_each), vote_s, meta={"config": repr(config)})
+                       np.full(S, predict_each), vote_s, meta={"config": repr(config)},
+                       refined={"scheme": by_scheme, "icp": by_icp})

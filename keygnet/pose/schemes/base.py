@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ..fitting import PnPConfig, PoseFit, kabsch
+from ..refine import RefineConfig, Refined
 from ..vote_accumulation import VotedKeypoints, VotingConfig
 
 
@@ -136,6 +137,13 @@ class Scheme(ABC):
             return PoseFit(np.eye(3), np.zeros(3), False)
         R, t = kabsch(model_keypoints[good], voted[good])
         return PoseFit(R, t, True)
+
+    def refine_pose(self, points_cam: np.ndarray, votes: np.ndarray, model_keypoints: np.ndarray, R: np.ndarray,
+                    t: np.ndarray, config: RefineConfig = RefineConfig()) -> Refined | None:
+        """The scheme's own refinement of the fitted pose R (3, 3), t (3,) mm from its votes (K, N[, D]) of the
+        points (N, 3) camera mm and the model keypoints (K, 3) mm, or None (the default: the fitted pose stands).
+        Point-to-plane ICP is not a scheme's: the pipeline runs it after this for any scheme."""
+        return None
 
     def keypoint_errors(self, voted: np.ndarray, gt_cam: np.ndarray, K: np.ndarray) -> KeypointErrors:
         """Per-keypoint errors of voted keypoints (K, voted_dim) against the GT-posed ones (K, 3) camera mm."""

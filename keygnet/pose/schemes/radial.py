@@ -6,12 +6,14 @@ import numpy as np
 import torch
 
 from ... import vote_fields as V
+from ..refine import RefineConfig, Refined, refine_radial_pose
 from ..vote_accumulation import VotedKeypoints, VotingConfig, vote_radial
 from .base import Scheme
 
 
 class RadialScheme(Scheme):
-    """RCVPose: 3 keypoints (bbox corners x2), scalar radii; voted in 3D, the mirror tie broken by the model points."""
+    """RCVPose: 3 keypoints (bbox corners x2), scalar radii; voted in 3D, the mirror tie broken by the model points;
+    the Kabsch pose of the voted keypoints refined by a robust least squares on all radii (`refine_pose`)."""
 
     name = "radial"
     vote_type = "radial"
@@ -44,3 +46,11 @@ class RadialScheme(Scheme):
         """Shell accumulator + trilateration (keygnet.pose.vote_accumulation.vote_radial); mirror ties broken by the
         model points."""
         return vote_radial(points_cam, votes, model_keypoints, voting.radial, model_points)
+
+    def refine_pose(self, points_cam: np.ndarray, votes: np.ndarray, model_keypoints: np.ndarray, R: np.ndarray,
+                    t: np.ndarray, config: RefineConfig = RefineConfig()) -> Refined | None:
+        """With config.radial_lsq, the joint robust least squares of the pose on all K x N radii
+        (keygnet.pose.refine.refine_radial_pose), started from the voted keypoints' Kabsch pose; else None."""
+        if not config.radial_lsq:
+            return None
+        return refine_radial_pose(points_cam, votes, model_keypoints, R, t, config)
