@@ -9,8 +9,8 @@ Both start from the pose that `Scheme.fit_pose` gives (Kabsch on the voted keypo
 
       e_kn = || R k_k + t - p_n || - r_kn            (K x N of them),
 
-  minimised with a robust loss (`lsq_loss` "soft_l1" / "huber" / "cauchy" / "linear" with scale
-  `lsq_f_scale_mm`, the cost of `scipy.optimize.least_squares`) by Levenberg-Marquardt on the 6 x 6 IRLS normal
+  minimised with a robust loss (`lsq_loss` "cauchy" (default) / "arctan" / "soft_l1" / "huber" / "linear" with
+  scale `lsq_f_scale_mm`, 5 mm, the losses and cost of `scipy.optimize.least_squares`) by Levenberg-Marquardt on the 6 x 6 IRLS normal
   equations (`robust_lm`; scipy's trust-region solver gives the same optimum but takes an SVD of the 3K N x 6
   Jacobian per step, 5-20x slower here). The rotation is a rotation-vector increment on the left of the start
   rotation, about the keypoints' centroid, scaled by the keypoints' RMS radius so that its 3 unknowns are in mm as
@@ -41,7 +41,7 @@ import numpy as np
 
 from ..errors import ConfigError
 
-LSQ_LOSSES = ("soft_l1", "huber", "cauchy", "linear")
+LSQ_LOSSES = ("soft_l1", "huber", "cauchy", "arctan", "linear")
 
 
 def _check_bool(owner: str, name: str, value: object) -> None:
@@ -54,8 +54,9 @@ class RefineConfig:
     """Pose refinement after the keypoint fit (`keygnet.pose.pipeline.PipelineConfig.refine`).
 
     radial_lsq: radial scheme, refine the Kabsch pose by the joint robust least squares on all radii (on by
-        default: it is the radial scheme's pose fit); lsq_loss one of LSQ_LOSSES, lsq_f_scale_mm its inlier scale
-        (mm), lsq_max_nfev the most residual evaluations, lsq_tol scipy's ftol = xtol = gtol.
+        default: it is the radial scheme's pose fit); lsq_loss one of LSQ_LOSSES (default cauchy: a redescending
+        loss; soft_l1 and huber are biased by the one-sided random radii of outliers, see docs/pose.md "Pose
+        refinement"), lsq_f_scale_mm its inlier scale (mm), lsq_max_nfev the most residual evaluations, lsq_tol scipy's ftol = xtol = gtol.
     icp: any scheme, point-to-plane ICP of the posed model onto the segment (off by default; needs model points
         and normals, `keygnet.pose.pipeline.icp_model_points`); icp_iterations the most iterations; correspondence
         distance from icp_max_dist_mm, times icp_dist_decay per iteration, down to icp_min_dist_mm; icp_trim the
@@ -65,7 +66,7 @@ class RefineConfig:
     """
 
     radial_lsq: bool = True
-    lsq_loss: str = "soft_l1"
+    lsq_loss: str = "cauchy"
     lsq_f_scale_mm: float = 5.0
     lsq_max_nfev: int = 100
     lsq_tol: float = 1e-10
@@ -158,6 +159,8 @@ def robust_loss(z: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
         return np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0)
     if loss == "cauchy":
         return np.log1p(z), 1.0 / (1.0 + z)
+    if loss == "arctan":
+        return np.arctan(z), 1.0 / (1.0 + z * z)
     raise ValueError(f"unknown loss {loss!r}; expected one of {', '.join(LSQ_LOSSES)}")
 
 
