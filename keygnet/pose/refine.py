@@ -171,7 +171,8 @@ def robust_lm(fun, jac, x0: np.ndarray, loss: str, f_scale: float, max_nfev: int
 
     Small dense problems only (a few unknowns): the normal equations are P x P, so a step costs one pass over the
     residuals, where scipy's trust-region solver takes an SVD of the whole Jacobian per step.
-    Stops when the relative cost decrease or the relative step falls below tol, or after max_nfev evaluations.
+    Stops when the relative cost decrease or the relative step falls below tol, at a (numerically) zero cost or
+    gradient, when the damping grows past 1e12 without a lower cost, or after max_nfev evaluations.
     """
     f2 = f_scale * f_scale
 
@@ -187,8 +188,8 @@ def robust_lm(fun, jac, x0: np.ndarray, loss: str, f_scale: float, max_nfev: int
         J = jac(x)
         H = J.T @ (J * w[:, None])
         g = J.T @ (w * r)
-        if not np.all(np.isfinite(H)) or np.max(np.abs(g)) <= tol * max(cost, 1e-300):
-            break
+        if not np.all(np.isfinite(H)) or cost <= 1e-24 * len(r) or np.max(np.abs(g)) <= tol * cost:
+            break  # an exact fit (no step can lower a zero cost) or a stationary point
         d = np.diag(H).copy()
         d = np.where(d > 0, d, 1.0)
         while nfev < max_nfev:
@@ -196,6 +197,9 @@ def robust_lm(fun, jac, x0: np.ndarray, loss: str, f_scale: float, max_nfev: int
                 step = -np.linalg.solve(H + lam * np.diag(d), g)
             except np.linalg.LinAlgError:
                 lam *= 10.0
+                if lam > 1e12:
+                    cost1 = np.inf
+                    break
                 continue
             r1 = fun(x + step)
             nfev += 1
@@ -203,6 +207,8 @@ def robust_lm(fun, jac, x0: np.ndarray, loss: str, f_scale: float, max_nfev: int
             if np.isfinite(cost1) and cost1 <= cost:
                 break
             lam *= 4.0
+            if lam > 1e12:  # no step along the gradient lowers the cost: a minimum to rounding
+                break
         else:
             break
         if not (np.isfinite(cost1) and cost1 <= cost):
