@@ -158,10 +158,11 @@ def main() -> int:
     print("| votes | scheme | stage | mean ADD(S) mm | median ADD(S) mm | ADD(S) < 0.1 d | ms / segment |")
     print("|---|---|---|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['votes']} | {r['scheme']} | {r['stage']} | {r['add_s_mean_mm']:.2f} | {r['add_s_median_mm']:.2f} | "
-              f"{100 * r['recall_0.1d']:.1f} % | {r['ms_per_segment']:.1f} |")
+        print(f"| {r['votes']} | {r['scheme']} | {r['stage']} | {r['add_s_mean_mm']:.2f} | "
+              f"{r['add_s_median_mm']:.2f} | {100 * r['recall_0.1d']:.1f} % | {r['ms_per_segment']:.1f} |")
     write_json(args.out, {"rows": rows, "segments": S, "points": points, "scenes": scenes, "images": images,
-                          "seconds": total, "cpu_seconds": cpu, "machine": platform.platform(), "python": platform.python_version()})
+                          "seconds": total, "cpu_seconds": cpu, "machine": platform.platform(),
+                          "python": platform.python_version()})
     print(f"wrote {args.out}")
     return 0
 

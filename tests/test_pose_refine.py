@@ -13,7 +13,6 @@ import trimesh
 
 from keygnet.errors import ConfigError
 from keygnet.geometry import random_rotations
-from keygnet.pose.fitting import kabsch
 from keygnet.pose.refine import (RefineConfig, icp_point_to_plane, refine_radial_pose, robust_loss, so3_exp,
                                  so3_left_jacobian)
 

@@ -10,9 +10,9 @@ Both start from the pose that `Scheme.fit_pose` gives (Kabsch on the voted keypo
       e_kn = || R k_k + t - p_n || - r_kn            (K x N of them),
 
   minimised with a robust loss (`lsq_loss` "cauchy" (default) / "arctan" / "soft_l1" / "huber" / "linear" with
-  scale `lsq_f_scale_mm`, 5 mm, the losses and cost of `scipy.optimize.least_squares`) by Levenberg-Marquardt on the 6 x 6 IRLS normal
-  equations (`robust_lm`; scipy's trust-region solver gives the same optimum but takes an SVD of the 3K N x 6
-  Jacobian per step, 5-20x slower here). The rotation is a rotation-vector increment on the left of the start
+  scale `lsq_f_scale_mm`, 5 mm, the losses and cost of `scipy.optimize.least_squares`) by Levenberg-Marquardt on
+  the 6 x 6 IRLS normal equations (`robust_lm`; scipy's trust-region solver gives the same optimum but takes an
+  SVD of the K N x 6 Jacobian per step, several times slower here). The rotation is a rotation-vector increment on the left of the start
   rotation, about the keypoints' centroid, scaled by the keypoints' RMS radius so that its 3 unknowns are in mm as
   the translation's are; the Jacobian is analytic (the left Jacobian of SO(3)).
 - `icp_point_to_plane` (`RefineConfig.icp`, any scheme): the posed model (points + normals) is aligned to the
@@ -56,7 +56,9 @@ class RefineConfig:
     radial_lsq: radial scheme, refine the Kabsch pose by the joint robust least squares on all radii (on by
         default: it is the radial scheme's pose fit); lsq_loss one of LSQ_LOSSES (default cauchy: a redescending
         loss; soft_l1 and huber are biased by the one-sided random radii of outliers, see docs/pose.md "Pose
-        refinement"), lsq_f_scale_mm its inlier scale (mm), lsq_max_nfev the most residual evaluations, lsq_tol scipy's ftol = xtol = gtol.
+        refinement"), lsq_f_scale_mm its inlier scale (mm), lsq_max_nfev the most residual evaluations, lsq_tol
+        the relative cost decrease, step or gradient at which it stops (`robust_lm`). With votes whose errors are
+        correlated across voters it is worse than the Kabsch pose (docs/pose.md "Pose refinement").
     icp: any scheme, point-to-plane ICP of the posed model onto the segment (off by default; needs model points
         and normals, `keygnet.pose.pipeline.icp_model_points`); icp_iterations the most iterations; correspondence
         distance from icp_max_dist_mm, times icp_dist_decay per iteration, down to icp_min_dist_mm; icp_trim the
@@ -105,7 +107,8 @@ class Refined(NamedTuple):
 
     R: (3, 3) rotation; t: (3,) mm (the start pose when ok is False)
     ok: the refinement ran and its pose is to be used
-    cost: the final cost (radial: the robust cost 0.5 sum f^2 rho(e^2 / f^2), mm^2; ICP: the truncated mean Huber cost, mm^2)
+    cost: the final cost (radial: the robust cost 0.5 sum f^2 rho(e^2 / f^2), mm^2; ICP: the truncated mean Huber
+        cost, mm^2)
     iterations: residual evaluations (radial) or accepted ICP steps
     costs: ICP, the cost (S,) after each accepted step, the start's first; empty for the radial fit
     """
