@@ -65,7 +65,7 @@ def test_refine_config_defaults_and_pipeline_slot():
     from keygnet.pose.pipeline import PipelineConfig
 
     c = RefineConfig()
-    assert c.radial_lsq and not c.icp
+    assert not c.radial_lsq and not c.icp
     assert PipelineConfig().refine == c
     with pytest.raises(ConfigError, match="PipelineConfig.refine"):
         PipelineConfig(refine={"icp": True})  # type: ignore[arg-type]
@@ -292,7 +292,7 @@ def _radial_keypoints(ds, obj_ids):
     return out
 
 
-def test_pipeline_radial_refines_by_default_and_keeps_the_voted_keypoints(tiny):
+def test_pipeline_radial_refines_on_request_and_keeps_the_voted_keypoints(tiny):
     from keygnet.pose.oracle import OracleConfig, OracleVotes
     from keygnet.pose.pipeline import PipelineConfig, estimate_poses, tiebreak_model_points
     from keygnet.pose.schemes import get_scheme
@@ -301,7 +301,12 @@ def test_pipeline_radial_refines_by_default_and_keeps_the_voted_keypoints(tiny):
     kps = _radial_keypoints(ds, seg.object_ids)
     mp = tiebreak_model_points(ds, seg.object_ids)
     src = OracleVotes("radial", OracleConfig(1.0, 2.0, 0.1, seed=2))
-    on = estimate_poses(seg, kps, src, PipelineConfig(scheme="radial"), model_points=mp)
+    on = estimate_poses(seg, kps, src, PipelineConfig(scheme="radial", refine=RefineConfig(radial_lsq=True)),
+                        model_points=mp)
+    assert np.array_equal(estimate_poses(seg, kps, src, PipelineConfig(scheme="radial"), model_points=mp).R, off_R := \
+        estimate_poses(seg, kps, src, PipelineConfig(scheme="radial", refine=RefineConfig(radial_lsq=False)),
+                       model_points=mp).R)  # the default: no refinement
+    del off_R
     off = estimate_poses(seg, kps, src, PipelineConfig(scheme="radial", refine=RefineConfig(radial_lsq=False)),
                          model_points=mp)
     assert on.refined["scheme"].all() and not on.refined["icp"].any() and not off.refined["scheme"].any()
@@ -350,16 +355,16 @@ def test_cli_pose_estimate_refinement_flags(tiny, tmp_path):
     seg_path = seg.save(tmp_path / "seg.npz")
     kp_path = save_keypoints(tmp_path / "kp.json", KeypointSet(_radial_keypoints(ds, seg.object_ids), "bbox",
                                                                vote_type="radial"))
-    runs = {"default": [], "plain": ["--no-radial-lsq"], "icp": ["--icp"]}
+    runs = {"default": [], "lsq": ["--radial-lsq"], "icp": ["--icp"]}
     for name, flags in runs.items():
         out = tmp_path / f"{name}.csv"
         assert main(["pose-estimate", "--segments", str(seg_path), "--dataset", str(root), "--keypoints",
                      str(kp_path), "--oracle", "--noise-mm", "1", "--out", str(out), "--no-progress", *flags]) == 0
         assert len(read_results(out)) == len(seg)
         runs[name] = read_json(out.with_suffix(".json"))["refined_segments"]
-    assert runs["default"] == {"scheme": len(seg), "icp": 0}
-    assert runs["plain"] == {"scheme": 0, "icp": 0}
-    assert runs["icp"]["scheme"] == len(seg) and runs["icp"]["icp"] > 0
+    assert runs["default"] == {"scheme": 0, "icp": 0}
+    assert runs["lsq"] == {"scheme": len(seg), "icp": 0}
+    assert runs["icp"]["scheme"] == 0 and runs["icp"]["icp"] > 0
 
 
 def test_refined_is_a_namedtuple_with_costs():

@@ -56,8 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Votes from a trained regressor (--regressor) or from the GT oracle (--oracle, "
                                    "with noise growing with the voter-keypoint distance and outliers), then voting "
                                    "(radial: shell accumulator + trilateration; offset: MeanShift; vector: RANSAC) "
-                                   "and Kabsch (3D) or PnP (2D); radial poses refined on all radii (--no-radial-lsq: "
-                                   "not), any pose by point-to-plane ICP with --icp. Writes OUT (BOP CSV) and "
+                                   "and Kabsch (3D) or PnP (2D); radial poses refined on all radii with "
+                                   "--radial-lsq, any pose by point-to-plane ICP with --icp. Writes OUT (BOP CSV) and "
                                    "OUT.json (keypoint errors).")
     _add_common(q)
     src = q.add_mutually_exclusive_group(required=True)
@@ -75,9 +75,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--hypotheses", type=int, default=128, help="vector: RANSAC hypotheses per round")
     q.add_argument("--inlier-cos", type=float, default=0.99, help="vector: inlier test cos > this")
     q.add_argument("--pnp", choices=("epnp", "ransac"), default="epnp", help="vector: PnP solver")
-    q.add_argument("--no-radial-lsq", action="store_true",
-                   help="radial: keep the Kabsch pose of the voted keypoints (default: refine it by a robust least "
-                        "squares on all radii)")
+    q.add_argument("--radial-lsq", action="store_true",
+                   help="radial: refine the Kabsch pose of the voted keypoints by a robust least squares on all radii "
+                        "(default: keep it; the refinement is worse when the vote errors are correlated)")
     q.add_argument("--icp", action="store_true",
                    help="refine every pose by point-to-plane ICP of the eval model (2000 seeded surface samples) "
                         "onto the segment")
@@ -195,7 +195,7 @@ def run_estimate(args: argparse.Namespace) -> int:
     if missing:
         raise ConfigError(f"no keypoints for objects {missing} of the segments")
     config = PipelineConfig(scheme=scheme, voting=voting, pnp=PnPConfig(method=args.pnp, seed=args.seed),
-                            refine=RefineConfig(radial_lsq=not args.no_radial_lsq, icp=bool(args.icp)))
+                            refine=RefineConfig(radial_lsq=bool(args.radial_lsq), icp=bool(args.icp)))
     model_points = tiebreak_model_points(ds, seg.object_ids, seed=args.seed) \
         if get_scheme(scheme).uses_model_points else None
     icp_models = icp_model_points(ds, seg.object_ids, seed=args.seed) if args.icp else None

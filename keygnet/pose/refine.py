@@ -53,8 +53,9 @@ def _check_bool(owner: str, name: str, value: object) -> None:
 class RefineConfig:
     """Pose refinement after the keypoint fit (`keygnet.pose.pipeline.PipelineConfig.refine`).
 
-    radial_lsq: radial scheme, refine the Kabsch pose by the joint robust least squares on all radii (on by
-        default: it is the radial scheme's pose fit); lsq_loss one of LSQ_LOSSES (default cauchy: a redescending
+    radial_lsq: radial scheme, refine the Kabsch pose by the joint robust least squares on all radii (off by
+        default: with the correlated vote errors of trained networks and of the benchmark's oracle it is worse than
+        the Kabsch pose, docs/pose.md "Pose refinement"); lsq_loss one of LSQ_LOSSES (default cauchy: a redescending
         loss; soft_l1 and huber are biased by the one-sided random radii of outliers, see docs/pose.md "Pose
         refinement"), lsq_f_scale_mm its inlier scale (mm), lsq_max_nfev the most residual evaluations, lsq_tol
         the relative cost decrease, step or gradient at which it stops (`robust_lm`). With votes whose errors are
@@ -67,7 +68,7 @@ class RefineConfig:
         for a step (fewer: ICP fails and the start pose stays).
     """
 
-    radial_lsq: bool = True
+    radial_lsq: bool = False
     lsq_loss: str = "cauchy"
     lsq_f_scale_mm: float = 5.0
     lsq_max_nfev: int = 100
