@@ -191,14 +191,16 @@ def _timed(spec: dict, step, dev: torch.device, rss0: float, extra: dict) -> dic
 
 
 def regressor_child(spec: dict) -> dict:
-    """One training step of the vote regressor's network (dgcnn arch): forward, vote loss, backward, Adam."""
+    """One training step of the vote regressor's network (spec "net": dgcnn or pointnet; "precision" float32 or
+    bfloat16 autocast): forward, vote loss, backward, Adam."""
     jit.set_threads(spec.get("threads", torch.get_num_threads()))
     from keygnet.pose.regressor import PointVoteNet, RegressorConfig, input_channels, vote_loss
+    from keygnet.pose.regressor.network import autocast
 
     dev = torch.device(spec["device"])
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    cfg = RegressorConfig(arch="dgcnn", k=spec["neighbours"], num_keypoints=spec["num_keypoints"],
-                          train_points=spec["n"], batch_size=spec["b"])
+    cfg = RegressorConfig(arch=spec.get("net", "dgcnn"), k=spec["neighbours"], num_keypoints=spec["num_keypoints"],
+                          train_points=spec["n"], batch_size=spec["b"], precision=spec.get("precision", "float32"))
     net = PointVoteNet(cfg, 1).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     g = torch.Generator().manual_seed(0)
@@ -210,12 +212,14 @@ def regressor_child(spec: dict) -> dict:
 
     def step(r: int) -> None:
         opt.zero_grad(set_to_none=True)
-        vote_loss(net(x, obj, cen), target, cfg).backward()
+        with autocast(cfg, dev):
+            out = net(x, obj, cen)
+        vote_loss(out.float(), target, cfg).backward()
         opt.step()
 
     with edge_impl(spec.get("impl", "auto")):
-        return _timed(spec, step, dev, rss0, extra={"preset": "regressor-dgcnn", "gp_form": None,
-                                                    "widths": list(cfg.widths)})
+        return _timed(spec, step, dev, rss0, extra={"preset": f"regressor-{cfg.arch}", "gp_form": None,
+                                                    "widths": list(cfg.widths), "precision": cfg.precision})
 
 
 def run_child(spec: dict) -> dict:
@@ -445,7 +449,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's); 1 avoids the "
                     "oversubscription stalls of a machine shared with other jobs")
     ap.add_argument("--child", help=argparse.SUPPRESS)
-    ap.add_argument("--only", choices=("steps", "loss", "penalty", "edge"), nargs="*", help="run only these parts")
+    ap.add_argument("--only", choices=("steps", "loss", "penalty", "edge", "regressor"), nargs="*",
+                    help="run only these parts")
     ap.add_argument("--rounds", type=int, default=3, help="edge: A/B rounds (fresh processes, order alternating)")
     ap.add_argument("--scale-b", type=int, default=8, help="edge: batch of the N and k scaling rows")
     ap.add_argument("--no-scaling", action="store_true", help="edge: skip the N and k scaling rows")
@@ -466,6 +471,18 @@ def main() -> int:
                     "quick": quick, "steps": [], "loss": [], "penalty": [], "edge": []}
     if "edge" in parts:
         report.update(bench_edge(args, quick))
+
+    if "regressor" in parts:  # the benchmark's vote regressor (bench small: pointnet, B 32, 256 points, 9 keypoints)
+        report["regressor"] = []
+        print(f"\n{'net':9} {'precision':9} {'s/step':>8}  (vote regressor, B 32, N 256, K 9; vs float32 pointnet)")
+        base = {"device": args.device, "group": "regressor", "arch": "regressor", "b": 8 if quick else 32,
+                "n": 64 if quick else 256, "neighbours": 16, "num_keypoints": 9, "reps": 1 if quick else args.reps,
+                "warmup": 1, **({"threads": args.threads} if args.threads else {})}
+        for net, prec in (("pointnet", "float32"), ("pointnet", "bfloat16"), ("dgcnn", "float32")):
+            r = run_child({**base, "net": net, "precision": prec})
+            report["regressor"].append(r)
+            ratio = r["step_s"] / report["regressor"][0]["step_s"]
+            print(f"{net:9} {prec:9} {r['step_s']:>8.3f}  {ratio:.2f}x")
 
     if "steps" in parts:
         specs = []

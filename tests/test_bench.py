@@ -72,8 +72,10 @@ def test_tiny_rows_tables_and_plots(tiny_run):
         for kp in (get_scheme(scheme).heuristic, "keygnet", "keygnet-shared", "optimize"):
             assert (out / "keypoints" / f"{scheme}_{kp}.json").is_file()
     # a BOP CSV per unit: 15 oracle units; 12 paired network units x 2 seeds; offset MIMO's 2 sets confirmed by
-    # dedicated networks x 2 seeds
-    assert len(list((out / "estimates").glob("synth__*.csv"))) == 15 + 24 + 4
+    # dedicated networks x 2 seeds; every network unit's poses again after ICP
+    assert len(list((out / "estimates").glob("synth__*.csv"))) == 15 + 2 * (24 + 4)
+    icp = [r for r in synth if r["keypoints"] == "fps+icp" and r["mode"] == "siso" and r["obj_id"] == "all"]
+    assert len(icp) == 1 and icp[0]["refinement"] == "icp" and icp[0]["seeds"] == [0, 1]
     # one paired network per scheme, mode and seed votes for both sets; the confirming ones are dedicated
     nets = sorted(p.name for p in (out / "nets").iterdir())
     assert "synth__offset__paired__mimo__paired__t1" in nets and "synth__offset__fps__mimo__confirm__t0" in nets
@@ -97,7 +99,7 @@ def test_tiny_rows_tables_and_plots(tiny_run):
             assert c["diff"] == pytest.approx(want, abs=1e-9)
     assert {(c["scheme"], c["mode"], c["a"], c["b"]) for c in con if c["test"] == "synth" and c["obj_id"] == "all"} \
         >= {("offset", "mimo", "fps", "keygnet"), ("radial", "siso", "bbox", "keygnet"),
-            ("offset", "mimo", "fps/dedicated", "keygnet/dedicated")}
+            ("offset", "mimo", "fps/dedicated", "keygnet/dedicated"), ("vector", "siso", "fps+icp", "keygnet+icp")}
 
 
 @pytest.mark.slow

@@ -58,6 +58,9 @@ class BenchPreset:
     # poses (the rows keep the first network's ADD(S) as add_s_stage1). None: no refiner.
     refiner: dict[str, Any] | None = None
     refiner_iterations: int = 2
+    # also score every network unit's poses after point-to-plane ICP on the segment's depth (rows "<set>+icp"): ICP
+    # compresses the differences between keypoint sets, so it is reported apart
+    icp: bool = False
     val_fraction: float = 0.1
     # oracle votes (keygnet.pose.oracle.OracleConfig)
     oracle_noise_mm: float = 2.0
@@ -122,7 +125,7 @@ PRESETS: dict[str, BenchPreset] = {
         regressor=dict(widths=(32, 64), global_width=64, head_widths=(32,), embed_dim=8, train_points=64,
                        batch_size=8, epochs=2, lr=3e-3, frame="pca", target_norm="scale", normal_k=8),
         val_fraction=0.2, model_points=300, eval_errors=("mssd", "mspd"),
-        refiner=dict(epochs=2), seeds=(0, 1), confirm=(("offset", "mimo"),)),
+        refiner=dict(epochs=2), icp=True, seeds=(0, 1), confirm=(("offset", "mimo"),)),
     # this 2-core machine: all 8 LM-O objects, one training seed, < 90 minutes
     "small": BenchPreset(
         name="small",
@@ -135,7 +138,7 @@ PRESETS: dict[str, BenchPreset] = {
         keygnet_segments=48,
         optimize=dict(steps=150, inits=("fps", "bbox"), random_starts=0, max_segments=48, points=128),
         regressor=dict(_REG_CPU, epochs=16),
-        refiner=dict(epochs=16, pose_noise_deg=20.0),
+        refiner=dict(epochs=16, pose_noise_deg=20.0), icp=True,
         confirm=(("offset", "mimo"),),
         num_threads=1),  # on 2 cores shared with other jobs one torch thread is ~4x faster per step than two
     # the paper's sizes, for a GPU (not run on this machine)
@@ -149,7 +152,7 @@ PRESETS: dict[str, BenchPreset] = {
         regressor=dict(widths=(64, 128, 256), global_width=1024, head_widths=(256, 128), embed_dim=32,
                        train_points=1024, batch_size=32, epochs=100, lr=1e-3, frame="pca", target_norm="scale"),
         net_sets=("heuristic", "keygnet", "keygnet-tight", "optimize"),
-        refiner=dict(epochs=100, pose_noise_deg=20.0),
+        refiner=dict(epochs=100, pose_noise_deg=20.0), icp=True,
         seeds=(0, 1, 2), confirm=(("radial", "mimo"), ("offset", "mimo"), ("vector", "mimo")),
         device="auto"),
 }

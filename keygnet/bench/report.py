@@ -235,10 +235,12 @@ def paper_claim_table(rows: Sequence[Mapping[str, Any]], contrasts: Sequence[Map
     contrasts = contrasts or []
     # the main design's rows and contrasts (the confirming dedicated networks, "<set>/dedicated", have their own)
     pooled = {(r["scheme"], r.get("kind", r["keypoints"]), r["mode"]): r for r in rows
-              if r.get("test", "synth") == test and str(r["obj_id"]) == obj_id and r.get("design") != "confirm"}
+              if r.get("test", "synth") == test and str(r["obj_id"]) == obj_id and r.get("design") != "confirm"
+              and "refinement" not in r}
     found = {}
     for c in contrasts:
-        if c.get("test", "synth") != test or str(c["obj_id"]) != obj_id or "/dedicated" in str(c["a"]):
+        if c.get("test", "synth") != test or str(c["obj_id"]) != obj_id or "/dedicated" in str(c["a"]) \
+                or "+icp" in str(c["a"]):
             continue
         found[(c.get("statistic", "add_s"), c["scheme"], c.get("a_kind", c["a"]), c.get("b_kind", c["b"]),
                c.get("mode_a", c["mode"]), c.get("mode_b", c["mode"]))] = c

@@ -156,6 +156,30 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
     return Evaluation(poses, _score(ds, split, test, poses, preset, tuple(preset.eval_errors)), stage1, parts)
 
 
+def _icp_evaluate(ds, split: str, test: SegmentSet, poses, models: Mapping[int, np.ndarray], csv: Path,
+                  preset: BenchPreset):
+    """The poses refined by point-to-plane ICP of the eval model onto each segment (keygnet.pose.refine, default
+    RefineConfig), their BOP CSV and scores. A pose ICP cannot refine stays as it was."""
+    import copy
+
+    from ..pose.refine import RefineConfig, icp_point_to_plane
+    from ..pose.vote_targets import segment_points_camera
+
+    out = copy.copy(poses)
+    out.R, out.t, out.vote_s = poses.R.copy(), poses.t.copy(), poses.vote_s.copy()
+    pts = segment_points_camera(test)
+    cfg = RefineConfig(icp=True)
+    for s in np.flatnonzero(poses.ok):
+        t0 = time.perf_counter()
+        m = models[int(test.obj_ids[s])]
+        r = icp_point_to_plane(pts[s], m[:, :3], m[:, 3:], poses.R[s], poses.t[s], cfg)
+        if r.ok:
+            out.R[s], out.t[s] = r.R, r.t
+        out.vote_s[s] += time.perf_counter() - t0
+    out.write_bop_csv(csv)
+    return out, _score(ds, split, test, out, preset, tuple(preset.eval_errors))
+
+
 def _history_times(history: Mapping[str, list[dict]], target: float) -> dict[str, Any]:
     """Training seconds (final elapsed), and seconds to the target validation error, per network."""
     from ..pose.regressor import time_to_error
@@ -322,14 +346,15 @@ def pooled_rows(records: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
 def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> list[dict[str, Any]]:
     """contrasts.json rows: per test and scheme, every set against the heuristic in each mode (b − a), each set's
     SISO − MIMO gap, and how each learned set changes that gap (paired over the instances and training seeds both
-    sides have); the confirming dedicated networks ("<set>/dedicated") against their own heuristic."""
+    sides have); the confirming dedicated networks ("<set>/dedicated") and the ICP-refined poses ("<set>+icp")
+    against their own heuristic."""
     from .stats import ContrastSpec, contrasts, gap_contrasts
 
     out: list[dict[str, Any]] = []
     kinds = list(dict.fromkeys([*preset.net_sets, *preset.oracle_sets]))
     for scheme in preset.schemes:
         recs = [r for r in records if r["rows"][0]["scheme"] == scheme]
-        for suffix in ("", "/dedicated"):
+        for suffix in ("", "/dedicated", "+icp", "/dedicated+icp"):
             names = [set_name(scheme, k) + suffix for k in kinds]
             heur, learned = names[0], [n for n in names[1:]]
             pairs: list = [(heur, n) for n in learned]
@@ -363,7 +388,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
 
     from ..bop.dataset import BopDataset
     from ..pose.oracle import OracleConfig, OracleVotes
-    from ..pose.pipeline import tiebreak_model_points
+    from ..pose.pipeline import icp_model_points, tiebreak_model_points
     from ..pose.regressor import dataset_scale
     from ..pose.schemes import SCHEMES
     from ..pose.vote_targets import model_centres, scheme_keypoints
@@ -416,6 +441,8 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     oracle_cfg = OracleConfig(preset.oracle_noise_mm, preset.oracle_noise_per_100mm, preset.oracle_outliers, seed,
                               preset.oracle_shared)
     networks = _Networks(preset, trn, val, sets, centres, scale, obj_ids, ndir, progress)
+    icp_models = {test: icp_model_points(tds, sorted(int(o) for o in tseg.object_ids), preset.model_points, seed)
+                  for test, tds, _, tseg, _ in tests} if preset.icp else {}
     bar = tqdm(total=len(units) * len(tests), desc="benchmark units", unit="unit", disable=not progress)
     for u in units:
         kp_name = u.keypoints_name
@@ -424,9 +451,13 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
         for test, tds, split, tseg, tmp in tests:
             name = u.name(test)
             path = udir / f"{name}.json"
+            icp_path = udir / f"{name}__icp.json"
+            with_icp = preset.icp and u.mode != "oracle"
             bar.set_postfix_str(name)
-            if path.is_file():
+            if path.is_file() and (not with_icp or icp_path.is_file()):
                 records.append(read_json(path))
+                if with_icp:
+                    records.append(read_json(icp_path))
                 bar.update(1)
                 continue
             extra: dict[int, dict[str, Any]] = {}
@@ -472,9 +503,22 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                 urows[0]["add_s_stage1"] = stage1
             rec = {"unit": name, "seed": u.seed, "rows": urows, "instances": _instances(scores),
                    "history": history if u.design != "paired" else {}, "scores_ar": scores.get("ar")}
-            write_json(path, rec)
+            if with_icp:  # the same poses refined by point-to-plane ICP on the segment's depth: their own rows
+                t0 = time.perf_counter()
+                ipo, isc = _icp_evaluate(tds, split, tseg, poses, icp_models[test], edir / f"{name}__icp.csv",
+                                         preset)
+                ib = {**base, "keypoints": f"{kp_name}+icp", "refinement": "icp",
+                      "eval_s": base["eval_s"] + time.perf_counter() - t0}
+                irec = {"unit": f"{name}__icp", "seed": u.seed, "instances": _instances(isc), "history": {},
+                        "rows": score_rows(isc, ipo, ib, sorted(int(o) for o in tseg.object_ids), extra),
+                        "scores_ar": isc.get("ar")}
+                write_json(icp_path, irec)
+            write_json(path, rec)  # after the ICP unit: a unit file means both are done
             records.append(rec)
             computed.append(name)
+            if with_icp:
+                records.append(irec)
+                computed.append(f"{name}__icp")
             bar.update(1)
     bar.close()
     timings["total_s"] = time.perf_counter() - t_start
