@@ -16,6 +16,7 @@ Usage (from the repository root; the data are generated once into OUT/data, each
 
     python experiments/estimator_study.py --scheme offset --mode mimo --variants base steps4x
     python experiments/estimator_study.py --list
+    python experiments/estimator_study.py --scheme offset --mode mimo --diagnose base refiner45
 
 The table is printed and written to OUT/<scheme>_<mode>.md / .json (one row per variant, appended as they finish).
 """
@@ -51,6 +52,9 @@ VARIANTS: dict[str, dict] = {
     # a refiner (frame "pose"): votes predicted in the axes of the `base` network's pose, 2 passes
     "refiner": {"frame": "pose", "pose_noise_deg": 20.0, "_stage1": "base", "_iterations": 2},
     "refiner45": {"frame": "pose", "pose_noise_deg": 45.0, "_stage1": "base", "_iterations": 4},
+    # the same refiner, its first pass from the first pose and its 3 flips about the model axes (best surface fit)
+    "refiner45flip": {"frame": "pose", "pose_noise_deg": 45.0, "_stage1": "base", "_iterations": 4,
+                      "_flips": True, "_network": "refiner45"},
     "refiner4x": {"epochs": 64, "frame": "pose", "pose_noise_deg": 20.0, "_stage1": "steps4x", "_iterations": 2},
 }
 
@@ -107,7 +111,7 @@ def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed
         return train_regressor(trn, kps, cfg, out_dir=run, val=val, resume=True, progress=True, obj_ids=obj_ids)
 
     t0 = time.perf_counter()
-    res = trained(name)
+    res = trained(VARIANTS[name].get("_network", name))
     train_s = sum(h[-1]["elapsed_s"] for h in res.history.values() if h)
     steps = sum(int(h[-1]["step"]) for h in res.history.values() if h)
     test = data.test
@@ -119,11 +123,14 @@ def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed
         from keygnet.pose.iterative import HypothesisVotes, refine_poses
 
         first = estimate_poses(test, kps, trained(VARIANTS[name]["_stage1"]).regressor, pcfg, model_points=mp)
-        poses = first
-        for _ in range(VARIANTS[name]["_iterations"]):
-            hyp = np.where(poses.ok[:, None, None], poses.R, np.eye(3)[None])
-            pred = HypothesisVotes(res.regressor, hyp).predict(test, kps)
-            poses = refine_poses(test, kps, res.regressor, poses, pcfg, mp, iterations=1)
+        poses = refine_poses(test, kps, res.regressor, first, pcfg, mp, iterations=VARIANTS[name]["_iterations"],
+                             flips=VARIANTS[name].get("_flips", False))
+        # the votes of the last pass: the refiner's in the rotations of the pass before (recomputed for the table)
+        prev = first if VARIANTS[name]["_iterations"] == 1 else \
+            refine_poses(test, kps, res.regressor, first, pcfg, mp, iterations=VARIANTS[name]["_iterations"] - 1,
+                         flips=VARIANTS[name].get("_flips", False))
+        pred = HypothesisVotes(res.regressor, np.where(prev.ok[:, None, None], prev.R, np.eye(3)[None])).predict(
+            test, kps)
     else:
         pred = res.regressor.predict(test, kps)
         poses = estimate_poses(test, kps, res.regressor, pcfg, model_points=mp)
@@ -138,6 +145,61 @@ def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed
            "kp_err_mm": float(np.nanmean(poses.kp_err_mm)), "add_s": 100 * float(scores["add_s"]["recall_0.1d"]),
            "val_err": res.history[next(iter(res.history))][-1].get("val_err")}
     return row
+
+
+def diagnose(out: Path, scheme: str, mode: str, stage1: str, refiner: str, seed: int) -> dict:
+    """Where a refiner's error comes from: the first network's rotation errors on the test segments, and the refiner's
+    vote error with the GT rotation, the GT rotation perturbed by 20 degrees, and the first network's rotation as
+    hypotheses (by bins of the first network's rotation error). Both networks must be trained (their variants run)."""
+    import torch
+
+    from keygnet.bench.data import prepare_data
+    from keygnet.bench.presets import PRESETS
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.keypoints.heuristics import heuristic_set
+    from keygnet.pose.augment import random_rotations
+    from keygnet.pose.pipeline import PipelineConfig, estimate_poses
+    from keygnet.pose.regressor import VoteRegressor
+    from keygnet.pose.schemes import get_scheme
+    from keygnet.pose.vote_targets import (gt_keypoints_camera, gt_rotations, model_centres, scheme_keypoints,
+                                           segment_points_camera)
+
+    torch.set_num_threads(1)
+    preset = PRESETS["small"]
+    preset = replace(preset, data=replace(preset.data, test_sensor=False, test_distractors=0))
+    data = prepare_data(out / "data", preset.data, progress=False)
+    ds = BopDataset(data.root)
+    obj_ids = sorted(int(o) for o in data.train.object_ids)
+    sch = get_scheme(scheme)
+    heur = heuristic_set("rcvpose" if sch.heuristic == "bbox" else sch.heuristic, ds, sch.num_keypoints, obj_ids,
+                         seed=preset.data.seed)
+    kps = scheme_keypoints(dict(heur.keypoints), model_centres(ds.models_info), scheme)
+    test = data.test
+    gt = sch.gt_votes(segment_points_camera(test), gt_keypoints_camera(test, kps), test.K)
+    first_net = VoteRegressor.load(out / f"{scheme}_{mode}_{stage1}_s{seed}" / "regressor.pt")
+    ref = VoteRegressor.load(out / f"{scheme}_{mode}_{refiner}_s{seed}" / "regressor.pt")
+    first = estimate_poses(test, kps, first_net, PipelineConfig(scheme=scheme))
+    Rg = gt_rotations(test)
+    cos = (np.trace(np.transpose(first.R, (0, 2, 1)) @ Rg, axis1=1, axis2=2) - 1) / 2
+    ang = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    res = {"stage1": stage1, "refiner": refiner, "segments": len(test),
+           "stage1_rotation_error_deg": {"median": float(np.median(ang)), "mean": float(ang.mean()),
+                                         "p25": float(np.percentile(ang, 25)), "p75": float(np.percentile(ang, 75)),
+                                         "over_45": float((ang > 45).mean())}, "refiner_vote_error": {}}
+    hyps = {"gt": Rg, "gt x 20 deg": Rg @ random_rotations(np.random.default_rng([seed, 1]), len(test), 20.0),
+            "stage 1": first.R}
+    for name, H in hyps.items():
+        res["refiner_vote_error"][name] = sch.vote_error_parts(ref.predict(test, kps, frames=H), gt).total
+    v = ref.predict(test, kps, frames=first.R)
+    err = np.linalg.norm(v - gt, axis=-1).mean(axis=(1, 2)) if v.ndim == 4 else np.abs(v - gt).mean(axis=(1, 2))
+    res["by_stage1_error"] = [{"deg": [lo, hi], "segments": int(((ang >= lo) & (ang < hi)).sum()),
+                               "refiner_vote_error": float(err[(ang >= lo) & (ang < hi)].mean())
+                               if ((ang >= lo) & (ang < hi)).any() else None}
+                              for lo, hi in ((0, 10), (10, 20), (20, 45), (45, 180))]
+    path = out / f"{scheme}_{mode}_diagnose_{refiner}.json"
+    path.write_text(json.dumps(res, indent=1))
+    print(json.dumps(res, indent=1))
+    return res
 
 
 def write_table(out: Path, scheme: str, mode: str, rows: list[dict]) -> Path:
@@ -164,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0, help="training seed (the data seed is the preset's)")
     ap.add_argument("--list", action="store_true", help="print the variants and exit")
+    ap.add_argument("--diagnose", nargs=2, metavar=("STAGE1", "REFINER"),
+                    help="after training: the first network's rotation errors and the refiner's vote error by "
+                         "hypothesis (two trained variants, e.g. base refiner45)")
     a = ap.parse_args(argv)
     if a.list:
         for k, v in VARIANTS.items():
@@ -173,6 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         ap.error(f"unknown variants {bad}; --list shows them")
     a.out.mkdir(parents=True, exist_ok=True)
+    if a.diagnose:
+        diagnose(a.out, a.scheme, a.mode, a.diagnose[0], a.diagnose[1], a.seed)
+        return 0
     path = a.out / f"{a.scheme}_{a.mode}.json"
     rows = json.loads(path.read_text()) if path.is_file() else []
     for v in a.variants:

@@ -74,7 +74,8 @@ def test_tiny_rows_tables_and_plots(tiny_run):
     # a BOP CSV per unit: 15 oracle units; 12 paired network units x 2 seeds; offset MIMO's 2 sets confirmed by
     # dedicated networks x 2 seeds; every network unit's poses again after ICP
     assert len(list((out / "estimates").glob("synth__*.csv"))) == 15 + 2 * (24 + 4)
-    icp = [r for r in synth if r["keypoints"] == "fps+icp" and r["mode"] == "siso" and r["obj_id"] == "all"]
+    icp = [r for r in synth if (r["scheme"], r["keypoints"], r["mode"], r["obj_id"]) ==
+           ("offset", "fps+icp", "siso", "all")]
     assert len(icp) == 1 and icp[0]["refinement"] == "icp" and icp[0]["seeds"] == [0, 1]
     # one paired network per scheme, mode and seed votes for both sets; the confirming ones are dedicated
     nets = sorted(p.name for p in (out / "nets").iterdir())
@@ -112,7 +113,7 @@ def test_tiny_resumes_without_retraining(tiny_run):
     # a run killed after training but before scoring one unit: that unit is scored again, nothing retrains
     (out / "units" / "synth__offset__fps__mimo__paired__t1.json").unlink()
     res = run_bench(out, get_preset("tiny"), progress=False)
-    assert res.computed == ["synth__offset__fps__mimo__paired__t1"]
+    assert res.computed == ["synth__offset__fps__mimo__paired__t1", "synth__offset__fps__mimo__paired__t1__icp"]
     assert res.trained == []
     assert {p: p.stat().st_mtime_ns for p in ckpts} == ckpts
     assert {p: p.stat().st_mtime_ns for p in kps} == kps

@@ -107,3 +107,41 @@ def test_refine_poses_votes_in_the_previous_rotations():
     assert np.allclose(spy.seen[1], gt_rotations(seg), atol=1e-6)
     with pytest.raises(ValueError, match="iterations"):
         refine_poses(seg, KEYPOINTS, spy, first, cfgp, iterations=0)
+
+
+class _FrameFollower:
+    """A stand-in refiner whose votes put the keypoints at the hypothesis' rotation and the GT translation: voting
+    returns the hypothesis, so only the flip search can correct a flipped start."""
+
+    def __init__(self):
+        self.config = type("C", (), {"frame": "pose"})()
+        self.scheme = "offset"
+
+    def predict(self, segments, keypoints, frames=None):
+        from keygnet.pose.vote_targets import segment_points_camera, stack_keypoints
+
+        kp = stack_keypoints(keypoints, segments.obj_ids)
+        cam = np.einsum("sij,skj->ski", frames, kp) + segments.t_m2c[:, None, :]
+        return cam[:, :, None, :] - segment_points_camera(segments)[:, None, :, :]
+
+
+def test_flip_search_recovers_a_flipped_start_by_the_surface_fit():
+    from keygnet.pose.iterative import FLIPS, surface_fit
+
+    seg = tiny_segments(6)
+    # model points: the objects' own (object-frame) segment points stand in for the model surface
+    model = {1: seg.points[seg.obj_ids == 1].reshape(-1, 3).astype(float),
+             2: seg.points[seg.obj_ids == 2].reshape(-1, 3).astype(float)}
+    cfgp = PipelineConfig(scheme="offset")
+    Rg = gt_rotations(seg)
+    first = estimate_poses(seg, KEYPOINTS, OracleVotes("offset", OracleConfig()), cfgp)
+    first.R = Rg @ FLIPS[3]  # every start turned 180 degrees about the model z axis
+    plain = refine_poses(seg, KEYPOINTS, _FrameFollower(), first, cfgp, model_points=model, iterations=2)
+    assert np.allclose(plain.R, Rg @ FLIPS[3], atol=1e-6)  # without the search the flip stays
+    out = refine_poses(seg, KEYPOINTS, _FrameFollower(), first, cfgp, model_points=model, iterations=2, flips=True)
+    assert np.allclose(out.R, Rg, atol=1e-6) and np.all(out.meta["flip"] == 3)
+    pts = seg.points[0].astype(float) @ Rg[0].T + seg.t_m2c[0]
+    assert surface_fit(pts, model[int(seg.obj_ids[0])], Rg[0], seg.t_m2c[0]) < 1e-6
+    assert surface_fit(pts, model[int(seg.obj_ids[0])], Rg[0] @ FLIPS[1], seg.t_m2c[0]) > 1.0
+    with pytest.raises(ValueError, match="model points"):
+        refine_poses(seg, KEYPOINTS, _FrameFollower(), first, cfgp, flips=True)

@@ -39,6 +39,7 @@ class BenchPreset:
     # design "confirm"): they confirm the paired contrast and measure the time to a fixed validation error with a
     # schedule that does not depend on the total step count
     confirm: tuple[tuple[str, str], ...] = ()
+    confirm_sets: tuple[str, ...] = ("heuristic", "keygnet")  # the sets that get the confirming networks
     confirm_regressor: dict[str, Any] = field(default_factory=lambda: {"lr_schedule": "constant", "lr": 1e-3})
     modes: tuple[str, ...] = MODES
     # KeyGNet (keygnet.train): TrainConfig fields over the training preset `keygnet_base` (cpu | paper); trained on
@@ -58,6 +59,7 @@ class BenchPreset:
     # poses (the rows keep the first network's ADD(S) as add_s_stage1). None: no refiner.
     refiner: dict[str, Any] | None = None
     refiner_iterations: int = 2
+    refiner_flips: bool = False  # the first refiner pass also tries the 3 flips about the model axes (best fit kept)
     # also score every network unit's poses after point-to-plane ICP on the segment's depth (rows "<set>+icp"): ICP
     # compresses the differences between keypoint sets, so it is reported apart
     icp: bool = False
@@ -78,7 +80,7 @@ class BenchPreset:
     def __post_init__(self) -> None:
         from ..validation import check_number
 
-        for name in ("oracle_sets", "net_sets"):
+        for name in ("oracle_sets", "net_sets", "confirm_sets"):
             bad = [k for k in getattr(self, name) if k not in SET_KINDS]
             if bad:
                 raise ConfigError(f"BenchPreset.{name}: unknown keypoint-set kinds {bad}; expected some of "
@@ -138,7 +140,9 @@ PRESETS: dict[str, BenchPreset] = {
         keygnet_segments=48,
         optimize=dict(steps=150, inits=("fps", "bbox"), random_starts=0, max_segments=48, points=128),
         regressor=dict(_REG_CPU, epochs=16),
-        refiner=dict(epochs=16, pose_noise_deg=20.0), icp=True,
+        # a refiner of the same budget, trained on GT rotations perturbed by |N(0, 45 deg)|, 4 passes
+        # (docs/pose.md "Competence": 47.2 -> 53.9 % ADD(S) for offset MIMO; 20 deg and 2 passes: 50.4 %)
+        refiner=dict(epochs=16, pose_noise_deg=45.0), refiner_iterations=4, icp=True,
         confirm=(("offset", "mimo"),),
         num_threads=1),  # on 2 cores shared with other jobs one torch thread is ~4x faster per step than two
     # the paper's sizes, for a GPU (not run on this machine)
@@ -152,7 +156,7 @@ PRESETS: dict[str, BenchPreset] = {
         regressor=dict(widths=(64, 128, 256), global_width=1024, head_widths=(256, 128), embed_dim=32,
                        train_points=1024, batch_size=32, epochs=100, lr=1e-3, frame="pca", target_norm="scale"),
         net_sets=("heuristic", "keygnet", "keygnet-tight", "optimize"),
-        refiner=dict(epochs=100, pose_noise_deg=20.0), icp=True,
+        refiner=dict(epochs=100, pose_noise_deg=45.0), refiner_iterations=4, icp=True,
         seeds=(0, 1, 2), confirm=(("radial", "mimo"), ("offset", "mimo"), ("vector", "mimo")),
         device="auto"),
 }

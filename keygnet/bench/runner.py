@@ -129,8 +129,8 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
               csv: Path, preset: BenchPreset, model_points, progress: bool, refine=None) -> Evaluation:
     """Poses of the test segments, their BOP CSV and the BOP 19 + ADD(S) scores (targets of the test objects).
 
-    refine: rotations (S, 3, 3) -> a VoteSource (a refiner's votes in those frames); its `preset.refiner_iterations`
-    passes start from the first poses."""
+    refine: a refiner (its `_RefinerVotes`); its `preset.refiner_iterations` passes (keygnet.pose.iterative
+    .refine_poses, with the flip search when `preset.refiner_flips`) start from the first poses."""
     from ..pose.pipeline import PipelineConfig, estimate_poses
 
     from ..pose.schemes import get_scheme
@@ -141,14 +141,12 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
     poses = estimate_poses(test, kps, rec, pcfg, model_points=model_points, progress=progress)
     stage1 = None
     if refine is not None:
+        from ..pose.iterative import refine_poses
+
         stage1 = _finite(_score(ds, split, test, poses, preset, ("mssd",)).get("add_s", {}).get("recall_0.1d"))
-        for _ in range(preset.refiner_iterations):
-            R = np.where(poses.ok[:, None, None], poses.R, np.eye(3)[None])
-            prev = poses
-            rec = _Recorded(refine(R))
-            poses = estimate_poses(test, kps, rec, pcfg, model_points=model_points, progress=progress)
-            poses.predict_s += prev.predict_s
-            poses.vote_s += prev.vote_s
+        rec = refine  # records the votes of each pass; the last pass' remain
+        poses = refine_poses(test, kps, refine, poses, pcfg, model_points, preset.refiner_iterations,
+                             flips=preset.refiner_flips)
     poses.write_bop_csv(csv)
     sch = get_scheme(scheme)
     parts = None if not len(test) else \
@@ -257,21 +255,23 @@ class _Network:
     def source(self, unit: BenchUnit, test: str) -> _SetVotes:
         return _SetVotes(self, self.slices[unit.kind], test)
 
-    def refiner_source(self, unit: BenchUnit):
-        """rotations (S, 3, 3) -> the refiner's votes of the unit's set in those frames (a VoteSource)."""
-        sl = self.slices[unit.kind]
-        return lambda R: _RefinerVotes(self.refiner, sl, R)
+    def refiner_source(self, unit: BenchUnit) -> _RefinerVotes:
+        """The refiner's votes of the unit's set (a refiner for keygnet.pose.iterative.refine_poses)."""
+        return _RefinerVotes(self.refiner, self.slices[unit.kind])
 
 
 class _RefinerVotes:
-    """A refiner's votes of one keypoint set (a slice of its keypoints) in given pose hypotheses (S, 3, 3)."""
+    """A refiner's votes of one keypoint set (a slice of its keypoints) in given pose hypotheses (S, 3, 3); keeps the
+    votes of its last call."""
 
-    def __init__(self, refiner: Any, keypoints: slice, rotations: np.ndarray):
-        self.refiner, self.keypoints, self.rotations = refiner, keypoints, rotations
-        self.scheme = refiner.scheme
+    def __init__(self, refiner: Any, keypoints: slice):
+        self.refiner, self.keypoints = refiner, keypoints
+        self.scheme, self.config, self.votes = refiner.scheme, refiner.config, None
 
-    def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray] | None = None) -> np.ndarray:
-        return self.refiner.predict(segments, frames=self.rotations)[:, self.keypoints]
+    def predict(self, segments: SegmentSet, keypoints: Mapping[int, np.ndarray] | None = None,
+                frames: np.ndarray | None = None) -> np.ndarray:
+        self.votes = self.refiner.predict(segments, frames=frames)[:, self.keypoints]
+        return self.votes
 
 
 class _Networks:
@@ -432,7 +432,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
             for tseed in preset.seeds:
                 units += [BenchUnit(scheme, kind, mode, main_design, tseed) for kind in preset.net_sets]
                 if (scheme, mode) in preset.confirm:
-                    units += [BenchUnit(scheme, kind, mode, "confirm", tseed) for kind in preset.net_sets]
+                    units += [BenchUnit(scheme, kind, mode, "confirm", tseed) for kind in preset.confirm_sets]
     udir, edir, ndir = out / "units", out / "estimates", out / "nets"
     for d in (udir, edir, ndir):
         d.mkdir(exist_ok=True)
