@@ -196,6 +196,10 @@ def diagnose(out: Path, scheme: str, mode: str, stage1: str, refiner: str, seed:
                                "refiner_vote_error": float(err[(ang >= lo) & (ang < hi)].mean())
                                if ((ang >= lo) & (ang < hi)).any() else None}
                               for lo, hi in ((0, 10), (10, 20), (20, 45), (45, 180))]
+    tr = data.train.subset(np.arange(0, len(data.train), 8))  # under- or overfitting: every 8th training segment
+    gtr = sch.gt_votes(segment_points_camera(tr), gt_keypoints_camera(tr, kps), tr.K)
+    res["stage1_vote_error"] = {"test": sch.vote_error_parts(first_net.predict(test, kps), gt).total,
+                                "train_every_8th": sch.vote_error_parts(first_net.predict(tr, kps), gtr).total}
     path = out / f"{scheme}_{mode}_diagnose_{refiner}.json"
     path.write_text(json.dumps(res, indent=1))
     print(json.dumps(res, indent=1))

@@ -84,7 +84,8 @@ def test_tiny_rows_tables_and_plots(tiny_run):
     # every vote network has its refiner; the rows keep the first network's ADD(S)
     assert sorted(n for n in nets if n.endswith("__refiner")) == sorted(f"{n}__refiner" for n in nets
                                                                           if not n.endswith("__refiner"))
-    assert all(0.0 <= r["add_s_stage1"] <= 1.0 for r in synth if r["mode"] != "oracle" and r["obj_id"] == "all")
+    assert all(0.0 <= r["add_s_stage1"] <= 1.0 for r in synth
+               if r["mode"] != "oracle" and r["obj_id"] == "all" and "refinement" not in r)
     ded = [r for r in synth if r["keypoints"] == "fps/dedicated" and r["obj_id"] == "all"]
     assert len(ded) == 1 and ded[0]["mode"] == "mimo" and ded[0]["design"] == "confirm"
     # contrasts: every learned net set against the heuristic, paired over instances and seeds; its difference is
@@ -94,10 +95,12 @@ def test_tiny_rows_tables_and_plots(tiny_run):
     for c in con:
         assert set(c) >= {"scheme", "mode", "a", "b", "test", "obj_id", "diff", "ci95"}
         assert c["ci95"][0] <= c["diff"] <= c["ci95"][1]
-        if c["obj_id"] == "all":
-            want = idx[(c["test"], c["scheme"], c["b"], c["mode"], "all")]["add_s"] - \
-                idx[(c["test"], c["scheme"], c["a"], c["mode"], "all")]["add_s"]
+        if c["obj_id"] == "all" and c["statistic"] == "add_s":
+            want = idx[(c["test"], c["scheme"], c["b"], c["mode_b"], "all")]["add_s"] - \
+                idx[(c["test"], c["scheme"], c["a"], c["mode_a"], "all")]["add_s"]
             assert c["diff"] == pytest.approx(want, abs=1e-9)
+    assert any(c["statistic"] == "gap" and (c["a"], c["b"]) == ("fps", "keygnet") for c in con)
+    assert any(c["mode"] == "siso-mimo" and c["a"] == c["b"] == "bbox" for c in con)
     assert {(c["scheme"], c["mode"], c["a"], c["b"]) for c in con if c["test"] == "synth" and c["obj_id"] == "all"} \
         >= {("offset", "mimo", "fps", "keygnet"), ("radial", "siso", "bbox", "keygnet"),
             ("offset", "mimo", "fps/dedicated", "keygnet/dedicated"), ("vector", "siso", "fps+icp", "keygnet+icp")}
