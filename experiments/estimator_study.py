@@ -59,6 +59,28 @@ VARIANTS: dict[str, dict] = {
 }
 
 
+def study_data(out: Path, scheme: str, progress: bool = True):
+    """The bench small data (test scenes without its sensor model and distractors), its dataset, objects, the
+    scheme and the scheme's heuristic keypoints (as the bench's, keygnet.bench.keypoints) with the anchor's centre."""
+    from keygnet.bench.data import prepare_data
+    from keygnet.bench.presets import PRESETS
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.keypoints.heuristics import heuristic_set
+    from keygnet.pose.schemes import get_scheme
+    from keygnet.pose.vote_targets import model_centres, scheme_keypoints
+
+    preset = PRESETS["small"]
+    preset = replace(preset, data=replace(preset.data, test_sensor=False, test_distractors=0))
+    data = prepare_data(out / "data", preset.data, progress=progress)
+    ds = BopDataset(data.root)
+    obj_ids = sorted(int(o) for o in data.train.object_ids)
+    sch = get_scheme(scheme)
+    heur = heuristic_set("rcvpose" if sch.heuristic == "bbox" else sch.heuristic, ds, sch.num_keypoints, obj_ids,
+                         seed=preset.data.seed)
+    kps = scheme_keypoints(dict(heur.keypoints), model_centres(ds.models_info), scheme)
+    return preset, data, ds, obj_ids, sch, kps
+
+
 def shared_part(scheme: str, pred: np.ndarray, gt: np.ndarray) -> float | None:
     """Mean over segments and keypoints of the norm of the voters' mean vote error (mm); None for vector votes.
 
@@ -74,28 +96,15 @@ def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed
     """Train (or resume) one variant and score it on the bench small test segments."""
     import torch
 
-    from keygnet.bench.data import prepare_data
-    from keygnet.bench.presets import PRESETS
     from keygnet.bop.dataset import BopDataset
-    from keygnet.keypoints.heuristics import heuristic_set
     from keygnet.metrics.bop_score import Bop19Config, evaluate_bop19
     from keygnet.pose.pipeline import PipelineConfig, estimate_poses, tiebreak_model_points
     from keygnet.pose.regressor import (RegressorConfig, RegressorTrainResult, VoteRegressor, dataset_scale,
                                         train_regressor)
-    from keygnet.pose.schemes import get_scheme
-    from keygnet.pose.vote_targets import gt_keypoints_camera, model_centres, scheme_keypoints, segment_points_camera
+    from keygnet.pose.vote_targets import gt_keypoints_camera, segment_points_camera
 
     torch.set_num_threads(threads)
-    preset = PRESETS["small"]
-    # the bench small data; the test scenes without its sensor model and distractors (clean, like training)
-    preset = replace(preset, data=replace(preset.data, test_sensor=False, test_distractors=0))
-    data = prepare_data(out / "data", preset.data, progress=True)
-    ds = BopDataset(data.root)
-    obj_ids = sorted(int(o) for o in data.train.object_ids)
-    sch = get_scheme(scheme)
-    heur = heuristic_set("rcvpose" if sch.heuristic == "bbox" else sch.heuristic, ds, sch.num_keypoints, obj_ids,
-                         seed=preset.data.seed)  # as the bench's heuristic sets (keygnet.bench.keypoints)
-    kps = scheme_keypoints(dict(heur.keypoints), model_centres(ds.models_info), scheme)
+    preset, data, ds, obj_ids, sch, kps = study_data(out, scheme)
     k = len(next(iter(kps.values())))
     trn, val = data.train.split(preset.val_fraction, preset.data.seed)
     scale = dataset_scale(ds.models_info, obj_ids)
@@ -153,27 +162,13 @@ def diagnose(out: Path, scheme: str, mode: str, stage1: str, refiner: str, seed:
     hypotheses (by bins of the first network's rotation error). Both networks must be trained (their variants run)."""
     import torch
 
-    from keygnet.bench.data import prepare_data
-    from keygnet.bench.presets import PRESETS
-    from keygnet.bop.dataset import BopDataset
-    from keygnet.keypoints.heuristics import heuristic_set
     from keygnet.pose.augment import random_rotations
     from keygnet.pose.pipeline import PipelineConfig, estimate_poses
     from keygnet.pose.regressor import VoteRegressor
-    from keygnet.pose.schemes import get_scheme
-    from keygnet.pose.vote_targets import (gt_keypoints_camera, gt_rotations, model_centres, scheme_keypoints,
-                                           segment_points_camera)
+    from keygnet.pose.vote_targets import gt_keypoints_camera, gt_rotations, segment_points_camera
 
     torch.set_num_threads(1)
-    preset = PRESETS["small"]
-    preset = replace(preset, data=replace(preset.data, test_sensor=False, test_distractors=0))
-    data = prepare_data(out / "data", preset.data, progress=False)
-    ds = BopDataset(data.root)
-    obj_ids = sorted(int(o) for o in data.train.object_ids)
-    sch = get_scheme(scheme)
-    heur = heuristic_set("rcvpose" if sch.heuristic == "bbox" else sch.heuristic, ds, sch.num_keypoints, obj_ids,
-                         seed=preset.data.seed)
-    kps = scheme_keypoints(dict(heur.keypoints), model_centres(ds.models_info), scheme)
+    preset, data, ds, obj_ids, sch, kps = study_data(out, scheme, progress=False)
     test = data.test
     gt = sch.gt_votes(segment_points_camera(test), gt_keypoints_camera(test, kps), test.K)
     first_net = VoteRegressor.load(out / f"{scheme}_{mode}_{stage1}_s{seed}" / "regressor.pt")
