@@ -127,7 +127,7 @@ PRESETS: dict[str, BenchPreset] = {
         regressor=dict(widths=(32, 64), global_width=64, head_widths=(32,), embed_dim=8, train_points=64,
                        batch_size=8, epochs=2, lr=3e-3, frame="pca", target_norm="scale", normal_k=8),
         val_fraction=0.2, model_points=300, eval_errors=("mssd", "mspd"),
-        refiner=dict(epochs=2), icp=True, seeds=(0, 1), confirm=(("offset", "mimo"),)),
+        refiner=dict(epochs=2), refiner_iterations=1, icp=True, seeds=(0, 1), confirm=(("offset", "mimo"),)),
     # this 2-core machine: all 8 LM-O objects, one training seed, < 90 minutes
     "small": BenchPreset(
         name="small",
