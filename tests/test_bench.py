@@ -88,6 +88,10 @@ def test_tiny_rows_tables_and_plots(tiny_run):
                if r["mode"] != "oracle" and r["obj_id"] == "all" and "refinement" not in r)
     ded = [r for r in synth if r["keypoints"] == "fps/dedicated" and r["obj_id"] == "all"]
     assert len(ded) == 1 and ded[0]["mode"] == "mimo" and ded[0]["design"] == "confirm"
+    assert ded[0]["kind"] == "heuristic/dedicated" and icp[0]["kind"] == "heuristic+icp"
+    # a contrast never pairs rows of different designs or refinements
+    assert all(("+icp" in c["a"]) == ("+icp" in c["b"]) and ("/dedicated" in c["a"]) == ("/dedicated" in c["b"])
+               for c in json.loads((out / "contrasts.json").read_text()))
     # contrasts: every learned net set against the heuristic, paired over instances and seeds; its difference is
     # the difference of the pooled rows (the same instances and seeds on both sides)
     con = json.loads((out / "contrasts.json").read_text())

@@ -461,7 +461,10 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                 bar.update(1)
                 continue
             extra: dict[int, dict[str, Any]] = {}
-            base: dict[str, Any] = {"scheme": u.scheme, "keypoints": kp_name, "kind": u.kind, "mode": u.mode,
+            # the kind names the set's family; the confirming networks' and the ICP rows' kinds carry their suffix,
+            # so that a contrast between kinds never pairs rows of different designs or refinements
+            kind = f"{u.kind}/dedicated" if u.design == "confirm" else u.kind
+            base: dict[str, Any] = {"scheme": u.scheme, "keypoints": kp_name, "kind": kind, "mode": u.mode,
                                     "test": test, "num_keypoints": k, "design": u.design, "seed": u.seed,
                                     "train_s": 0.0 if u.mode == "oracle" else None, "time_to_error_s": None}
             history: dict[str, list] = {}
@@ -507,7 +510,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                 t0 = time.perf_counter()
                 ipo, isc = _icp_evaluate(tds, split, tseg, poses, icp_models[test], edir / f"{name}__icp.csv",
                                          preset)
-                ib = {**base, "keypoints": f"{kp_name}+icp", "refinement": "icp",
+                ib = {**base, "keypoints": f"{kp_name}+icp", "kind": f"{kind}+icp", "refinement": "icp",
                       "eval_s": base["eval_s"] + time.perf_counter() - t0}
                 irec = {"unit": f"{name}__icp", "seed": u.seed, "instances": _instances(isc), "history": {},
                         "rows": score_rows(isc, ipo, ib, sorted(int(o) for o in tseg.object_ids), extra),
