@@ -10,6 +10,7 @@ from typing import Mapping, NamedTuple, Sequence
 import numpy as np
 import torch
 
+from ...errors import ConfigError
 from ...segments import SegmentSet
 from ..vote_targets import segment_points_camera, stack_keypoints
 from .config import RegressorConfig
@@ -73,10 +74,12 @@ class VoteRegressor:
         estimate; required for it, refused otherwise.
         """
         c = self.config
-        if (c.frame == "pose") != (frames is not None):
-            raise ValueError("a refiner (frame 'pose') needs the pose hypotheses `frames`; other regressors take none")
+        if (c.frame == "pose") != (frames is not None):  # ConfigError: one line from the CLI (pose-estimate)
+            raise ConfigError("this regressor is a refiner (frame 'pose'): it needs the pose hypotheses `frames` of a "
+                              "first estimate (keygnet.pose.iterative.refine_poses)" if c.frame == "pose" else
+                              "only a refiner (frame 'pose') takes pose hypotheses `frames`")
         if frames is not None and np.shape(frames) != (len(segments), 3, 3):
-            raise ValueError(f"frames must be (S, 3, 3) = ({len(segments)}, 3, 3); got {np.shape(frames)}")
+            raise ConfigError(f"frames must be (S, 3, 3) = ({len(segments)}, 3, 3); got {np.shape(frames)}")
         if keypoints is not None and len(segments):
             kk = stack_keypoints(keypoints, segments.obj_ids).shape[1]
             if kk != c.num_keypoints:
