@@ -373,3 +373,27 @@ def test_refined_is_a_namedtuple_with_costs():
     r = Refined(np.eye(3), np.zeros(3), True, 0.0, 0)
     assert r.costs == () and r._fields == ("R", "t", "ok", "cost", "iterations", "costs")
     assert dataclasses.is_dataclass(RefineConfig) and RefineConfig.__dataclass_params__.frozen
+
+
+def test_icp_refined_equals_icp_inside_the_pipeline(tiny):
+    """ICP applied to finished poses (icp_refined) gives the poses estimate_poses gives with ICP on; the input stays."""
+    from keygnet.pose.oracle import OracleConfig, OracleVotes
+    from keygnet.pose.pipeline import PipelineConfig, estimate_poses, icp_model_points, icp_refined
+    from keygnet.pose.vote_targets import model_centres, scheme_keypoints
+
+    root, ds, seg = tiny
+    rng = np.random.default_rng(0)
+    kps = scheme_keypoints({o: ds.models_info[o].bbox_center + rng.uniform(-30, 30, (8, 3)) for o in seg.object_ids},
+                           model_centres(ds.models_info), "offset")
+    src = OracleVotes("offset", OracleConfig(2.0, 3.0, 0.1, seed=1, shared=0.5))
+    models = icp_model_points(ds, seg.object_ids)
+    plain = estimate_poses(seg, kps, src, PipelineConfig(scheme="offset"))
+    inside = estimate_poses(seg, kps, src, PipelineConfig(scheme="offset", refine=RefineConfig(icp=True)),
+                            icp_models=models)
+    R0 = plain.R.copy()
+    after = icp_refined(seg, plain, models)
+    np.testing.assert_array_equal(after.R, inside.R)
+    np.testing.assert_array_equal(after.t, inside.t)
+    np.testing.assert_array_equal(after.refined["icp"], inside.refined["icp"])
+    assert after.refined["icp"].any() and np.array_equal(plain.R, R0) and not plain.refined["icp"].any()
+    np.testing.assert_array_equal(after.kp_err_mm, plain.kp_err_mm)

@@ -132,7 +132,6 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
     refine: a refiner (its `_RefinerVotes`); its `preset.refiner_iterations` passes (keygnet.pose.iterative
     .refine_poses, with the flip search when `preset.refiner_flips`) start from the first poses."""
     from ..pose.pipeline import PipelineConfig, estimate_poses
-
     from ..pose.schemes import get_scheme
     from ..pose.vote_targets import gt_keypoints_camera, segment_points_camera
 
@@ -156,24 +155,11 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
 
 def _icp_evaluate(ds, split: str, test: SegmentSet, poses, models: Mapping[int, np.ndarray], csv: Path,
                   preset: BenchPreset):
-    """The poses refined by point-to-plane ICP of the eval model onto each segment (keygnet.pose.refine, default
-    RefineConfig), their BOP CSV and scores. A pose ICP cannot refine stays as it was."""
-    import copy
+    """The poses refined by point-to-plane ICP (keygnet.pose.pipeline.icp_refined, default RefineConfig), their BOP
+    CSV and scores."""
+    from ..pose.pipeline import icp_refined
 
-    from ..pose.refine import RefineConfig, icp_point_to_plane
-    from ..pose.vote_targets import segment_points_camera
-
-    out = copy.copy(poses)
-    out.R, out.t, out.vote_s = poses.R.copy(), poses.t.copy(), poses.vote_s.copy()
-    pts = segment_points_camera(test)
-    cfg = RefineConfig(icp=True)
-    for s in np.flatnonzero(poses.ok):
-        t0 = time.perf_counter()
-        m = models[int(test.obj_ids[s])]
-        r = icp_point_to_plane(pts[s], m[:, :3], m[:, 3:], poses.R[s], poses.t[s], cfg)
-        if r.ok:
-            out.R[s], out.t[s] = r.R, r.t
-        out.vote_s[s] += time.perf_counter() - t0
+    out = icp_refined(test, poses, models)
     out.write_bop_csv(csv)
     return out, _score(ds, split, test, out, preset, tuple(preset.eval_errors))
 
@@ -356,7 +342,7 @@ def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> li
         recs = [r for r in records if r["rows"][0]["scheme"] == scheme]
         for suffix in ("", "/dedicated", "+icp", "/dedicated+icp"):
             names = [set_name(scheme, k) + suffix for k in kinds]
-            heur, learned = names[0], [n for n in names[1:]]
+            heur, learned = names[0], names[1:]
             pairs: list = [(heur, n) for n in learned]
             pairs += [ContrastSpec(n, n, "mimo", "siso") for n in names]
             out += contrasts(recs, pairs)

@@ -177,6 +177,29 @@ def icp_model_points(dataset: Any, obj_ids: Sequence[int], n: int = 2000, seed: 
     return out
 
 
+def icp_refined(segments: SegmentSet, poses: PoseResults, icp_models: Mapping[int, np.ndarray],
+                config: RefineConfig = RefineConfig(icp=True)) -> PoseResults:
+    """A copy of `poses` (of these segments, in order) with every found pose refined by point-to-plane ICP of the
+    model (icp_models {obj_id: (V, 6)}, `icp_model_points`) onto the segment; a pose ICP cannot refine stays.
+    refined["icp"] marks the refined ones; vote_s gains the ICP time; the keypoint errors stay the voted ones."""
+    import copy
+
+    out = copy.copy(poses)
+    out.R, out.t, out.vote_s = poses.R.copy(), poses.t.copy(), poses.vote_s.copy()
+    out.refined = {k: np.asarray(v).copy() for k, v in (poses.refined or {}).items()}
+    by_icp = np.zeros(len(poses), bool)
+    pts = segment_points_camera(segments)
+    for s in np.flatnonzero(poses.ok):
+        t0 = time.perf_counter()
+        m = np.asarray(icp_models[int(segments.obj_ids[s])], np.float64)
+        r = icp_point_to_plane(pts[s], m[:, :3], m[:, 3:6], poses.R[s], poses.t[s], config)
+        if r.ok:
+            out.R[s], out.t[s], by_icp[s] = r.R, r.t, True
+        out.vote_s[s] += time.perf_counter() - t0
+    out.refined["icp"] = by_icp
+    return out
+
+
 def estimate_poses(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], source: VoteSource,
                    config: PipelineConfig = PipelineConfig(), model_points: Mapping[int, np.ndarray] | None = None,
                    progress: bool = False, icp_models: Mapping[int, np.ndarray] | None = None) -> PoseResults:
