@@ -140,6 +140,50 @@ def test_tiny_resumes_without_retraining(tiny_run):
         run_bench(out, get_preset("tiny", seed=1), progress=False)
 
 
+@pytest.mark.slow
+def test_tiny_units_in_parallel_processes(tiny_run, tmp_path):
+    """--workers 2 runs the (scheme, mode) groups in spawned processes: the same units and rows as one process (up to
+    the float order of another thread count), each network trained once, by the worker that needs it."""
+    import shutil
+
+    out = tmp_path / "tiny"
+    shutil.copytree(tiny_run, out)
+    before = json.loads((out / "results.json").read_text())
+    gone = sorted(p.name[:-5] for p in (out / "units").glob("*__offset__*.json"))
+    for name in gone:
+        (out / "units" / f"{name}.json").unlink()
+    nets = sorted(p.name for p in (out / "nets").glob("synth__offset__*") if not p.name.endswith("__refiner"))
+    for p in (out / "nets").glob("synth__offset__*"):
+        shutil.rmtree(p)
+    assert gone and nets
+    res = run_bench(out, get_preset("tiny"), progress=False, workers=2)
+    assert sorted(res.computed) == gone
+    assert sorted(res.trained) == nets
+    after = json.loads((out / "results.json").read_text())
+    key = lambda r: (r.get("test"), r["scheme"], r["keypoints"], r["mode"], str(r["obj_id"]))  # noqa: E731
+    b = {key(r): r for r in before}
+    a = {key(r): r for r in after}
+    assert a.keys() == b.keys()
+    for k in a:
+        for m in ("add_s", "add_s_auc", "ar", "kp_err_mm", "test_vote_err"):
+            if b[k].get(m) is None:
+                assert a[k].get(m) is None, (k, m)
+            else:
+                assert a[k].get(m) == pytest.approx(b[k][m], rel=1e-5, abs=1e-9), (k, m)
+
+
+def test_group_order_costliest_first():
+    from keygnet.bench.parallel import group_order, worker_threads
+
+    p = get_preset("small")
+    groups = [(s, m) for s in ("radial", "offset", "vector") for m in ("oracle", "siso", "mimo")]
+    order = group_order(p, groups)
+    assert order[0] == ("offset", "mimo")  # the one with the confirming networks
+    assert [m for _, m in order[:3]] == ["mimo"] * 3 and [m for _, m in order[-3:]] == ["oracle"] * 3
+    assert sorted(order) == sorted(groups)
+    assert worker_threads(p, 2) == 1 and worker_threads(p.with_overrides(num_threads=0), 1) >= 1
+
+
 def _rows():
     rows = []
     for mode, val in (("siso", 0.6), ("mimo", 0.4), ("oracle", 0.9)):
@@ -172,6 +216,12 @@ def test_presets():
     assert get_preset("tiny", schemes=("vector", "radial")).schemes == ("radial", "vector")
     assert get_preset("small", train_seeds=(0, 1, 2)).seeds == (0, 1, 2)
     assert get_preset("verdict").seeds == (0, 1, 2)
+    assert get_preset("small").refiner_iterations_of("radial") == 1
+    assert get_preset("small").refiner_iterations_of("offset") == 4
+    with pytest.raises(ConfigError, match="refiner_iterations_by_scheme"):
+        get_preset("small").with_overrides(refiner_iterations_by_scheme={"nope": 1})
+    with pytest.raises(ConfigError, match="refiner_iterations_by_scheme"):
+        get_preset("small").with_overrides(refiner_iterations_by_scheme={"radial": 0})
     with pytest.raises(ConfigError, match="seeds"):
         get_preset("small").with_overrides(seeds=(1, 1))
     with pytest.raises(ConfigError, match="net_sets"):

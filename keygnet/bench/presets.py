@@ -59,6 +59,8 @@ class BenchPreset:
     # poses (the rows keep the first network's ADD(S) as add_s_stage1). None: no refiner.
     refiner: dict[str, Any] | None = None
     refiner_iterations: int = 2
+    # per-scheme pass counts over `refiner_iterations` (radial voting costs ~8x offset's per pass on this CPU)
+    refiner_iterations_by_scheme: dict[str, int] = field(default_factory=dict)
     refiner_flips: bool = False  # the first refiner pass also tries the 3 flips about the model axes (best fit kept)
     # also score every network unit's poses after point-to-plane ICP on the segment's depth (rows "<set>+icp"): ICP
     # compresses the differences between keypoint sets, so it is reported apart
@@ -90,11 +92,21 @@ class BenchPreset:
         for s in self.seeds:
             check_number("BenchPreset", "seeds", s, 0, integer=True)
         check_number("BenchPreset", "refiner_iterations", self.refiner_iterations, 1, integer=True)
+        for scheme, n in self.refiner_iterations_by_scheme.items():
+            if scheme not in REGISTRY:
+                raise ConfigError(f"BenchPreset.refiner_iterations_by_scheme: unknown scheme {scheme!r}; expected "
+                                  f"some of {', '.join(REGISTRY)}")
+            check_number("BenchPreset", f"refiner_iterations_by_scheme[{scheme}]", n, 1, integer=True)
         for pair in self.confirm:
             if len(pair) != 2 or pair[1] not in MODES:
                 raise ConfigError(f"BenchPreset.confirm: (scheme, mode) pairs with mode in {MODES}; got {pair!r}")
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         object.__setattr__(self, "confirm", tuple((str(a), str(b)) for a, b in self.confirm))
+
+    def refiner_iterations_of(self, scheme: str) -> int:
+        """The refiner passes of a scheme's units: its entry in `refiner_iterations_by_scheme`, else
+        `refiner_iterations`."""
+        return int(self.refiner_iterations_by_scheme.get(scheme, self.refiner_iterations))
 
     def target_error_of(self, scheme: str) -> float:
         """The validation vote error whose training time is reported: the preset's, else the scheme's own."""
@@ -142,8 +154,9 @@ PRESETS: dict[str, BenchPreset] = {
         regressor=dict(_REG_CPU, epochs=16),
         # a refiner of the same budget, trained on GT rotations perturbed by |N(0, 45 deg)|, 4 passes
         # (docs/pose.md "Competence": 47.2 -> 53.9 % ADD(S) for offset MIMO; 20 deg and 2 passes: 50.4 %)
-        refiner=dict(epochs=16, pose_noise_deg=45.0), refiner_iterations=4, icp=True,
-        confirm=(("offset", "mimo"),),
+        # radial: 1 pass (its voting is ~180 ms per segment here against ~25 ms for offset and vector)
+        refiner=dict(epochs=16, pose_noise_deg=45.0), refiner_iterations=4, refiner_iterations_by_scheme={"radial": 1},
+        icp=True, confirm=(("offset", "mimo"),),
         num_threads=1),  # on 2 cores shared with other jobs one torch thread is ~4x faster per step than two
     # the paper's sizes, for a GPU (not run on this machine)
     "paper": BenchPreset(

@@ -129,7 +129,7 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
               csv: Path, preset: BenchPreset, model_points, progress: bool, refine=None) -> Evaluation:
     """Poses of the test segments, their BOP CSV and the BOP 19 + ADD(S) scores (targets of the test objects).
 
-    refine: a refiner (its `_RefinerVotes`); its `preset.refiner_iterations` passes (keygnet.pose.iterative
+    refine: a refiner (its `_RefinerVotes`); its `preset.refiner_iterations_of(scheme)` passes (keygnet.pose.iterative
     .refine_poses, with the flip search when `preset.refiner_flips`) start from the first poses."""
     from ..pose.pipeline import PipelineConfig, estimate_poses
     from ..pose.schemes import get_scheme
@@ -144,7 +144,7 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
 
         stage1 = _finite(_score(ds, split, test, poses, preset, ("mssd",)).get("add_s", {}).get("recall_0.1d"))
         rec = refine  # records the votes of each pass; the last pass' remain
-        poses = refine_poses(test, kps, refine, poses, pcfg, model_points, preset.refiner_iterations,
+        poses = refine_poses(test, kps, refine, poses, pcfg, model_points, preset.refiner_iterations_of(scheme),
                              flips=preset.refiner_flips)
     poses.write_bop_csv(csv)
     sch = get_scheme(scheme)
@@ -368,8 +368,12 @@ def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
 
 
 def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progress: bool = True,
-              workers: int = 1) -> BenchResult:
-    """Run (or resume) the benchmark of a preset into OUT; write results.json, results.md and the plots."""
+              workers: int = 1, group: tuple[str, str] | None = None) -> BenchResult:
+    """Run (or resume) the benchmark of a preset into OUT; write results.json, results.md and the plots.
+
+    workers: processes for the data generation and, after the data and the keypoint sets, for the units: each
+    (scheme, mode) group of units runs in its own process (keygnet.bench.parallel; same files as one process).
+    group: only this (scheme, mode)'s units, and no results or report (a worker's task)."""
     from tqdm import tqdm
 
     from ..bop.dataset import BopDataset
@@ -423,7 +427,18 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     for d in (udir, edir, ndir):
         d.mkdir(exist_ok=True)
     records: list[dict[str, Any]] = []
-    computed, trained = [], []
+    computed: list[str] = []
+    trained: list[str] = []
+    if group is not None:
+        units = [u for u in units if (u.scheme, u.mode) == tuple(group)]
+    elif workers > 1:
+        from .parallel import run_groups
+
+        missing = [(u, udir / f"{u.name(t[0])}.json") for u in units for t in tests
+                   if not (udir / f"{u.name(t[0])}.json").is_file()]
+        groups = list(dict.fromkeys((u.scheme, u.mode) for u, _ in missing))
+        if len(groups) > 1:
+            computed, trained = run_groups(out, preset, groups, workers, [p for _, p in missing], progress)
     oracle_cfg = OracleConfig(preset.oracle_noise_mm, preset.oracle_noise_per_100mm, preset.oracle_outliers, seed,
                               preset.oracle_shared)
     networks = _Networks(preset, trn, val, sets, centres, scale, obj_ids, ndir, progress)
@@ -510,6 +525,8 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                 computed.append(f"{name}__icp")
             bar.update(1)
     bar.close()
+    if group is not None:
+        return BenchResult(out, [], computed=computed, trained=trained)
     timings["total_s"] = time.perf_counter() - t_start
     rows = pooled_rows(records)
     result = BenchResult(out, rows, computed=computed, trained=trained)
