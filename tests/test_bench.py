@@ -89,6 +89,10 @@ def test_tiny_rows_tables_and_plots(tiny_run):
     ded = [r for r in synth if r["keypoints"] == "fps/dedicated" and r["obj_id"] == "all"]
     assert len(ded) == 1 and ded[0]["mode"] == "mimo" and ded[0]["design"] == "confirm"
     assert ded[0]["kind"] == "heuristic/dedicated" and icp[0]["kind"] == "heuristic+icp"
+    # the dedicated (constant-lr) networks report the time to half their set's constant-vote floor
+    assert ded[0]["rel_target"] == 0.5 and ded[0]["baseline_err"] > 0 and ded[0]["val_err_rel"] > 0
+    assert "Time to a validation error (constant lr)" in md
+    assert all("rel_target" not in r for r in synth if r.get("design") == "paired")
     # a contrast never pairs rows of different designs or refinements
     assert all(("+icp" in c["a"]) == ("+icp" in c["b"]) and ("/dedicated" in c["a"]) == ("/dedicated" in c["b"])
                for c in json.loads((out / "contrasts.json").read_text()))

@@ -141,6 +141,24 @@ def summary_table(rows: Sequence[Mapping[str, Any]], test: str) -> str:
     return "\n".join(lines)
 
 
+def convergence_table(rows: Sequence[Mapping[str, Any]], test: str) -> str:
+    """Training time of the networks that kept their history (the confirming, constant-lr networks) to the fixed
+    validation error and to a fraction of their set's constant-vote floor (keygnet.bench.convergence)."""
+    sel = [r for r in rows if r["obj_id"] == "all" and r.get("test", "synth") == test and "rel_target" in r
+           and r.get("refinement") is None]
+    if not sel:
+        return ""
+    lines = ["| scheme | keypoints | mode | floor | final val err | final / floor | s to fixed target | "
+             "s to fraction of floor |", "|---|---|---|---:|---:|---:|---:|---:|"]
+    for r in sorted(sel, key=lambda r: (r["scheme"], r["mode"], r["keypoints"])):
+        tgt, frac = r.get("target_error"), r.get("rel_target")
+        lines.append(f"| {r['scheme']} | {r['keypoints']} | {r['mode']} | {_num(r.get('baseline_err'))} | "
+                     f"{_num(r.get('val_err'))} | {_num(r.get('val_err_rel'), '.2f')} | "
+                     f"{_num(r.get('time_to_error_s'), '.0f')}{'' if tgt is None else f' (≤ {tgt:g})'} | "
+                     f"{_num(r.get('time_to_rel_error_s'), '.0f')}{'' if frac is None else f' (≤ {frac:g} floor)'} |")
+    return "\n".join(lines)
+
+
 def gap_table(rows: Sequence[Mapping[str, Any]], test: str, metric: str = "add_s") -> str:
     """SISO - MIMO gap of the pooled metric per scheme and keypoint set (the paper's MIMO claim)."""
     idx = _index(rows)
@@ -359,6 +377,12 @@ def markdown_report(rows: Sequence[Mapping[str, Any]], preset_name: str, seed: i
         c = contrasts_table(contrasts, test)
         if c:
             lines += ["### Paired contrasts (ADD(S) %, b − a)", "", c, ""]
+        c = convergence_table(rows, test) if test == "synth" else ""
+        if c:
+            lines += ["### Time to a validation error (constant lr)", "",
+                      "floor: the validation error of a constant vote per object and keypoint (the set's own scale); "
+                      "a fixed error in mm favours keypoints near the surface, a fraction of the floor does not.",
+                      "", c, ""]
         c = gap_contrasts_table(contrasts, test)
         if c:
             lines += ["### Change of the SISO − MIMO gap (ADD(S) %, paired)", "", c, ""]

@@ -528,6 +528,10 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     if group is not None:
         return BenchResult(out, [], computed=computed, trained=trained)
     timings["total_s"] = time.perf_counter() - t_start
+    from .convergence import add_relative_times
+
+    add_relative_times(records, trn, val, {(s, set_name(s, kind)): scheme_keypoints(v, centres, s)
+                                           for (s, kind), v in sets.items()})
     rows = pooled_rows(records)
     result = BenchResult(out, rows, computed=computed, trained=trained)
     write_json(out / "results.json", rows)

@@ -26,6 +26,7 @@ COMMAND_MODULES: list[str] = [
     "optimize",
     "compare",
     "pose",
+    "select",
     "eval_poses",
     "bench",
     "demo",

@@ -1,0 +1,192 @@
+"""`keygnet bank` and `keygnet select`: a bank of candidate keypoints, and the subset chosen by validation pose error.
+
+    keygnet bank DATASET --out BANK.json [--extra fps8=FPS.json ...]
+    keygnet pose-train --segments TRAIN.npz --keypoints BANK.json --scheme offset --out BANKRUN
+    keygnet select --segments VAL.npz --bank BANKRUN/regressor.pt --keypoints BANK.json --num-keypoints 8 --out KP.json
+    keygnet select --segments VAL.npz --oracle --keypoints BANK.json --scheme radial --noise-mm 2 --out KP.json
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from ..pose.schemes import scheme_names
+    from ..pose.selection import OBJECTIVES
+
+    p = sub.add_parser("bank", help="a bank of candidate keypoints per object (surface, shells, box corners)",
+                       description="Candidate keypoints for every object of a BOP dataset, written as one keypoint "
+                                   "file whose params name each candidate's family: FPS points on the model surface, "
+                                   "points on spheres of given radii (object diameters) about the box centre, the box "
+                                   "corners at given scales, and named extra sets appended. Train a vote network on "
+                                   "it (`pose-train --keypoints BANK.json`), then `keygnet select`.")
+    p.add_argument("dataset", type=Path, help="BOP dataset root")
+    p.add_argument("--out", type=Path, required=True, help="output keypoint file (.json)")
+    p.add_argument("--fps", type=int, default=16, help="FPS points on the model surface (default 16)")
+    p.add_argument("--shells", type=float, nargs="*", default=[0.25, 0.5, 1.0, 1.5],
+                   help="shell radii in object diameters about the box centre (default 0.25 0.5 1 1.5)")
+    p.add_argument("--per-shell", type=int, default=8, help="points per shell (default 8)")
+    p.add_argument("--box-scales", type=float, nargs="*", default=[1.0, 2.0],
+                   help="box corners scaled about the centre by these factors (default 1 2)")
+    p.add_argument("--extra", nargs="*", default=[], metavar="NAME=KP.json",
+                   help="keypoint files appended to the bank, each as its own family")
+    p.add_argument("--objects", type=int, nargs="*", help="only these object ids")
+    p.add_argument("--samples", type=int, default=20_000, help="surface samples for FPS (default 20000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run_bank)
+
+    q = sub.add_parser("select", help="choose keypoints from a bank by validation pose error",
+                       description="Vote every keypoint of the bank on validation segments (a network trained on the "
+                                   "bank, or the GT oracle with noise), then per object search the N-subset of the "
+                                   "candidates whose pose (Kabsch / PnP on the voted subset, plus the centre where "
+                                   "the scheme votes for it) minimises the objective: beam search from the best "
+                                   "triple, then swaps. Writes the chosen keypoints as a keypoint file for `export`, "
+                                   "`pose-train` and the benchmark.")
+    q.add_argument("--segments", type=Path, required=True,
+                   help="validation segments (.npz; not the ones the bank's network trained on)")
+    q.add_argument("--dataset", type=Path, help="BOP dataset root (default: the one the cache was made from)")
+    q.add_argument("--keypoints", type=Path, required=True, help="the bank (keypoint file from `keygnet bank`)")
+    src = q.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bank", type=Path, help="a vote network trained on the bank (RUN/regressor.pt)")
+    src.add_argument("--oracle", action="store_true", help="GT votes + noise instead of a network")
+    q.add_argument("--scheme", choices=scheme_names(), help="voting scheme (default: the network's; required with "
+                                                            "--oracle)")
+    q.add_argument("--num-keypoints", type=int, required=True, help="keypoints per object (centre not counted)")
+    q.add_argument("--objective", choices=OBJECTIVES, default="add_s",
+                   help="add_s: ADD(S) recall at 0.1 d (default); add_s_auc: area under its curve to 0.5 d; kp_err: "
+                        "mean voted-keypoint error (no pose)")
+    q.add_argument("--beam", type=int, default=4, help="beam width (1: greedy; default 4)")
+    q.add_argument("--swap-passes", type=int, default=2, help="passes of single swaps after the search (default 2)")
+    q.add_argument("--init-pool", type=int, default=12,
+                   help="starting triples are drawn from the candidates with the smallest keypoint errors (default 12)")
+    q.add_argument("--model-points", type=int, default=1000, help="eval-model vertices for ADD(S) (default 1000)")
+    q.add_argument("--out", type=Path, required=True, help="output keypoint file (.json)")
+    q.add_argument("--noise-mm", type=float, default=0.0, help="oracle: displacement sigma at distance 0 (mm)")
+    q.add_argument("--noise-per-100mm", type=float, default=0.0, help="oracle: sigma growth per 100 mm")
+    q.add_argument("--noise-shared", type=float, default=0.0, help="oracle: shared fraction of the noise variance")
+    q.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
+    q.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (the network's votes)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--no-progress", action="store_true", help="no progress bars")
+    q.set_defaults(func=run_select)
+
+
+def run_bank(args: argparse.Namespace) -> int:
+    from ..bop.dataset import BopDataset
+    from ..errors import ConfigError
+    from ..fileio import check_writable
+    from ..keypoints.bank import BankConfig, bank_keypoint_set, build_bank
+    from ..keypoints.io import load_keypoints, save_keypoints
+    from ..validation import check_path_component
+
+    check_writable(args.out)
+    cfg = BankConfig(fps=args.fps, shells=tuple(args.shells), per_shell=args.per_shell,
+                     box_scales=tuple(args.box_scales), samples=args.samples, seed=args.seed)
+    ds = BopDataset(args.dataset)
+    objs = sorted(args.objects) if args.objects else list(ds.obj_ids)
+    unknown = sorted(set(objs) - set(ds.obj_ids))
+    if unknown:
+        raise ConfigError(f"--objects: {unknown} are not objects of {args.dataset}")
+    extra = {}
+    for item in args.extra:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ConfigError(f"--extra {item!r}: expected NAME=KP.json")
+        check_path_component(name, "--extra NAME")
+        if name in extra:
+            raise ConfigError(f"--extra: the name {name!r} is given twice")
+        extra[name] = load_keypoints(Path(path), known_obj_ids=ds.obj_ids).keypoints
+    bank = build_bank(ds, objs, cfg, extra)
+    save_keypoints(args.out, bank_keypoint_set(bank, cfg, str(ds.root), list(extra)))
+    counts: dict[str, int] = {}
+    for f in bank.families:
+        counts[f] = counts.get(f, 0) + 1
+    print(f"{len(objs)} objects x {len(bank.families)} candidates: "
+          + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def run_select(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ..bop.dataset import BopDataset
+    from ..errors import ConfigError
+    from ..fileio import check_writable
+    from ..keypoints.bank import bank_from_keypoint_set
+    from ..keypoints.io import KeypointSet, load_keypoints, save_keypoints
+    from ..pose.oracle import OracleConfig, OracleVotes
+    from ..pose.pipeline import PipelineConfig, tiebreak_model_points
+    from ..pose.regressor import VoteRegressor
+    from ..pose.schemes import get_scheme
+    from ..pose.selection import SelectConfig, select_subsets, vote_bank
+    from ..pose.vote_targets import model_centres, scheme_keypoints
+    from ..segments import SegmentSet, dataset_root_of
+    from ..validation import check_number
+
+    check_writable(args.out)
+    check_number("", "--model-points", args.model_points, 3, integer=True)
+    cfg = SelectConfig(num_keypoints=args.num_keypoints, objective=args.objective, beam=args.beam,
+                       swap_passes=args.swap_passes, init_pool=args.init_pool, seed=args.seed)
+    oracle_cfg = OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed, args.noise_shared)
+    seg = SegmentSet.load(args.segments)
+    ds = BopDataset(dataset_root_of(seg, args.dataset, args.segments))
+    kpset = load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids)
+    bank = bank_from_keypoint_set(kpset)
+    M = len(bank.families)
+    objs = sorted(int(o) for o in seg.object_ids)
+    missing = sorted(set(objs) - set(bank.keypoints))
+    if missing:
+        raise ConfigError(f"{args.keypoints}: the bank has no candidates for objects {missing} of the segments")
+    if args.bank is not None:
+        source = VoteRegressor.load(args.bank, device=args.device)
+        scheme = source.scheme
+        if args.scheme and args.scheme != scheme:
+            raise ConfigError(f"--bank: the network predicts {scheme!r} votes, not {args.scheme!r}")
+        kps = {int(o): np.asarray(v, np.float64) for o, v in source.keypoints.items()}
+        for o in objs:
+            if o not in kps or len(kps[o]) < M or not np.allclose(kps[o][:M], bank.keypoints[o], atol=1e-6):
+                raise ConfigError(f"--bank {args.bank}: the network was not trained on the bank {args.keypoints} "
+                                  f"(object {o}'s keypoints differ)")
+    else:
+        if args.scheme is None:
+            raise ConfigError("--oracle needs --scheme")
+        scheme = args.scheme
+        source = OracleVotes(scheme, oracle_cfg)
+        kps = scheme_keypoints({o: bank.keypoints[o] for o in objs}, model_centres(ds.models_info), scheme)
+    K = len(kps[objs[0]])
+    voted = vote_bank(seg, {o: kps[o] for o in objs}, source, PipelineConfig(scheme=scheme),
+                      model_points=tiebreak_model_points(ds, objs, seed=args.seed)
+                      if get_scheme(scheme).uses_model_points else None,
+                      fixed=tuple(range(M, K)), progress=not args.no_progress)
+    pts = tiebreak_model_points(ds, objs, args.model_points, args.seed)
+    info = ds.models_info
+    chosen = select_subsets(voted, pts, {o: float(info[o].diameter) for o in objs},
+                            {o: bool(info[o].is_symmetric) for o in objs}, cfg, progress=not args.no_progress)
+    sch = get_scheme(scheme)
+    out = KeypointSet({o: bank.keypoints[o][chosen[o].indices] for o in objs}, "select", sch.vote_type, args.seed,
+                      str(ds.root),
+                      {"bank": str(args.keypoints), "source": "oracle" if args.bank is None else str(args.bank),
+                       "scheme": scheme, "objective": cfg.objective, "num_keypoints": cfg.num_keypoints,
+                       "beam": cfg.beam, "swap_passes": cfg.swap_passes, "init_pool": cfg.init_pool,
+                       "fixed_columns": K - M, "segments": str(args.segments),
+                       "indices": {str(o): chosen[o].indices.tolist() for o in objs},
+                       "families": {str(o): [bank.families[i] for i in chosen[o].indices] for o in objs},
+                       "value": {str(o): chosen[o].value for o in objs},
+                       "start_value": {str(o): chosen[o].start_value for o in objs}})
+    save_keypoints(args.out, out)
+    label = {"add_s": "ADD(S) recall", "add_s_auc": "ADD(S) AUC", "kp_err": "keypoint error"}[cfg.objective]
+    print(f"| object | segments | {label} | start | chosen families |")
+    print("|---|---:|---:|---:|---|")
+    for o in objs:
+        v, s0 = chosen[o].value, chosen[o].start_value
+        show = (lambda x: f"{x:.2f}") if cfg.objective == "kp_err" else (lambda x: f"{-x:.3f}")
+        fams: dict[str, int] = {}
+        for i in chosen[o].indices:
+            fams[bank.families[i]] = fams.get(bank.families[i], 0) + 1
+        print(f"| {o} | {int(np.sum(seg.obj_ids == o))} | {show(v)} | {show(s0)} | "
+              + ", ".join(f"{k} {n}" for k, n in fams.items()) + " |")
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,249 @@
+"""Choose keypoints by what they do to the pose: subsets of a voted keypoint bank scored by validation pose error.
+
+Each keypoint is voted on its own (its accumulator, MeanShift or RANSAC sees only its own votes), so the bank's
+keypoints are voted once per validation segment (`vote_bank`), and any subset's pose is then a fit to those voted
+keypoints: Kabsch for the 3D schemes (batched over segments), PnP for the 2D one. The search (`select_subsets`)
+runs per object: the best start among the triples of the `init_pool` candidates with the smallest voted-keypoint
+error, then a beam search that adds one candidate at a time up to `num_keypoints`, then swap passes that replace one
+member while the objective improves. Ties are broken by a seeded order, so the same seed gives the same subsets.
+(Radial's mirror tie-break sees the whole bank when it votes, so radial subsets are scored slightly optimistically.)
+
+Objectives (lower is better; `objective_value`):
+- add_s: the ADD(S) recall at 0.1 diameter (ADI for symmetric objects), negated; ties broken by the mean ADD(S)
+  error in diameters, clipped at 1.
+- add_s_auc: the area under the ADD(S) recall curve up to 0.5 diameter, negated (smoother than add_s).
+- kp_err: the mean voted-keypoint error of the subset (mm; px for vector), no pose fit.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Any, Mapping, NamedTuple, Sequence
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..segments import SegmentSet
+
+OBJECTIVES: tuple[str, ...] = ("add_s", "add_s_auc", "kp_err")
+
+
+@dataclass(frozen=True)
+class SelectConfig:
+    """The search: subset size (the fixed columns, e.g. the centre, come on top), objective, beam width, swap passes,
+    the size of the pool whose triples are tried as starts, the ADD(S) threshold (diameters) and the seed."""
+
+    num_keypoints: int = 8
+    objective: str = "add_s"
+    beam: int = 4
+    swap_passes: int = 2
+    init_pool: int = 12
+    threshold: float = 0.1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        from ..validation import check_choice, check_number
+
+        check_number("SelectConfig", "num_keypoints", self.num_keypoints, 1, 1024, integer=True)
+        check_choice("SelectConfig", "objective", self.objective, OBJECTIVES)
+        check_number("SelectConfig", "beam", self.beam, 1, 1024, integer=True)
+        check_number("SelectConfig", "swap_passes", self.swap_passes, 0, 100, integer=True)
+        check_number("SelectConfig", "init_pool", self.init_pool, 3, 1024, integer=True)
+        check_number("SelectConfig", "threshold", self.threshold, 0.0, 10.0, lo_open=True)
+        check_number("SelectConfig", "seed", self.seed, 0, integer=True)
+
+
+class BankVoted(NamedTuple):
+    """A bank's keypoints voted on validation segments.
+
+    scheme: the voting scheme
+    obj_ids: (S,) object of each segment
+    voted: (S, M, D) voted keypoints, camera frame (D 3: mm; vector D 2: px), NaN where a keypoint was not found
+    gt: (S, M, 3) the GT-posed keypoints, camera mm
+    model_keypoints: {obj_id: (M, 3) mm} the voted keypoints in the model frame (the bank, then fixed columns)
+    R, t: (S, 3, 3), (S, 3) mm GT poses
+    K: (S, 3, 3) intrinsics
+    fixed: columns every subset includes (the centre where the scheme votes for it)
+    """
+
+    scheme: str
+    obj_ids: np.ndarray
+    voted: np.ndarray
+    gt: np.ndarray
+    model_keypoints: dict[int, np.ndarray]
+    R: np.ndarray
+    t: np.ndarray
+    K: np.ndarray
+    fixed: tuple[int, ...]
+
+
+class Selection(NamedTuple):
+    """One object's chosen subset: candidate indices (ascending, fixed columns excluded), its objective value, the
+    objective of the best start, and the number of subsets scored."""
+
+    indices: np.ndarray
+    value: float
+    start_value: float
+    evaluated: int
+
+
+def vote_bank(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], source: Any, config: Any = None,
+              model_points: Mapping[int, np.ndarray] | None = None, fixed: Sequence[int] = (),
+              progress: bool = False) -> BankVoted:
+    """Vote every keypoint of the bank on every segment (keygnet.pose.pipeline.estimate_poses, the votes of `source`
+    for `keypoints` {obj_id: (M, 3) mm}, which must be what the source votes for); fixed: columns every subset keeps."""
+    from .pipeline import PipelineConfig, estimate_poses
+
+    cfg = config or PipelineConfig(scheme=source.scheme)
+    res = estimate_poses(segments, keypoints, source, cfg, model_points=model_points, progress=progress)
+    M = len(next(iter(keypoints.values())))
+    bad = [c for c in fixed if not 0 <= int(c) < M]
+    if bad:
+        raise ConfigError(f"vote_bank: fixed columns {bad} outside the {M} keypoints")
+    return BankVoted(cfg.scheme, segments.obj_ids.copy(), np.asarray(res.keypoints_voted, np.float64),
+                     np.asarray(res.keypoints_gt, np.float64), {int(o): np.asarray(v, np.float64) for o, v in keypoints.items()},
+                     np.asarray(segments.R_m2c, np.float64), np.asarray(segments.t_m2c, np.float64),
+                     np.asarray(segments.K, np.float64), tuple(int(c) for c in fixed))
+
+
+class _ObjectData(NamedTuple):
+    voted: np.ndarray  # (S, M, D)
+    gt: np.ndarray  # (S, M, 3)
+    model_kp: np.ndarray  # (M, 3)
+    K: np.ndarray  # (S, 3, 3)
+    R: np.ndarray  # (S, 3, 3) GT
+    t: np.ndarray  # (S, 3) GT, mm
+    points: Any  # keygnet.metrics.errors.ModelPoints (its KD-tree built once, reused by every ADI)
+    symmetric: bool
+    diameter: float
+
+
+def _object_data(bank: BankVoted, obj_id: int, model_points: np.ndarray, diameter: float,
+                 symmetric: bool) -> _ObjectData:
+    from ..metrics.errors import ModelPoints
+
+    sel = np.flatnonzero(bank.obj_ids == obj_id)
+    return _ObjectData(bank.voted[sel], bank.gt[sel], bank.model_keypoints[int(obj_id)], bank.K[sel], bank.R[sel],
+                       bank.t[sel], ModelPoints(np.asarray(model_points, np.float64)), bool(symmetric),
+                       float(diameter))
+
+
+def _fit(scheme: str, d: _ObjectData, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses (S, 3, 3), (S, 3) and found (S,) of every segment from the voted keypoints in `cols`."""
+    from .fitting import kabsch
+    from .schemes import get_scheme
+
+    sch = get_scheme(scheme)
+    v = d.voted[:, cols]
+    S = len(v)
+    if sch.voted_dim == 3:
+        good = np.all(np.isfinite(v), axis=-1)  # (S, k)
+        ok = good.sum(1) >= 3
+        src = np.broadcast_to(d.model_kp[cols], v.shape)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            R, t = kabsch(src, np.where(good[..., None], v, 0.0), good.astype(np.float64))
+        return np.asarray(R), np.asarray(t), ok
+    R = np.repeat(np.eye(3)[None], S, 0)
+    t = np.zeros((S, 3))
+    ok = np.zeros(S, bool)
+    for s in range(S):
+        f = sch.fit_pose(v[s], d.model_kp[cols], d.K[s])
+        R[s], t[s], ok[s] = f.R, f.t, f.ok
+    return R, t, ok
+
+
+def add_s_errors(d: _ObjectData, R: np.ndarray, t: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """ADD (ADI for a symmetric object; keygnet.metrics.errors) of each segment's pose, in diameters; inf where no
+    pose was found."""
+    from ..metrics.errors import add, adi
+
+    if not len(R):
+        return np.zeros(0)
+    ok = ok & np.all(np.isfinite(R), axis=(1, 2)) & np.all(np.isfinite(t), axis=1)
+    R = np.where(ok[:, None, None], R, np.eye(3))
+    t = np.where(ok[:, None], t, 0.0)
+    e = (adi if d.symmetric else add)(R, t, d.R, d.t, d.points) / d.diameter
+    return np.where(ok & np.isfinite(e), e, np.inf)
+
+
+def objective_value(scheme: str, d: _ObjectData, cols: np.ndarray, config: SelectConfig) -> float:
+    """The objective of the subset `cols` on one object's segments (lower is better; see the module docstring)."""
+    if config.objective == "kp_err":
+        v = d.voted[:, cols]
+        if v.shape[-1] == 3:
+            err = np.linalg.norm(v - d.gt[:, cols], axis=-1)
+        else:  # pixels: project the GT keypoints
+            p = np.einsum("sij,skj->ski", d.K, d.gt[:, cols])
+            err = np.linalg.norm(v - p[..., :2] / p[..., 2:3], axis=-1)
+        err = np.where(np.isfinite(err), err, np.nanmax(np.where(np.isfinite(err), err, 0.0)) * 10 + 1e3)
+        return float(err.mean())
+    e = add_s_errors(d, *_fit(scheme, d, cols))
+    if config.objective == "add_s":
+        return float(-np.mean(e < config.threshold) + 1e-3 * np.mean(np.minimum(e, 1.0)))
+    grid = np.linspace(0.0, 0.5, 51)[1:]
+    return float(-np.mean(e[:, None] < grid[None, :]))
+
+
+def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diameters: Mapping[int, float],
+                   symmetric: Mapping[int, bool], config: SelectConfig = SelectConfig(),
+                   obj_ids: Sequence[int] | None = None, progress: bool = False) -> dict[int, Selection]:
+    """Per object, the `config.num_keypoints` candidates (the non-fixed columns) whose subset with the fixed columns
+    minimises the objective on that object's voted segments. model_points {obj_id: (V, 3) mm} (eval-model samples),
+    diameters {obj_id: mm}, symmetric {obj_id: ADI is used}."""
+    from tqdm import tqdm
+
+    objs = sorted({int(o) for o in bank.obj_ids} if obj_ids is None else {int(o) for o in obj_ids})
+    M = bank.voted.shape[1]
+    fixed = np.asarray(bank.fixed, np.int64)
+    free = np.setdiff1d(np.arange(M), fixed)
+    n = int(config.num_keypoints)
+    if n > len(free):
+        raise ConfigError(f"SelectConfig.num_keypoints = {n}: the bank has {len(free)} candidates")
+    out: dict[int, Selection] = {}
+    for o in tqdm(objs, desc="selecting keypoints", unit="obj", disable=not progress):
+        if not np.any(bank.obj_ids == o):
+            raise ConfigError(f"select_subsets: object {o} has no voted segments")
+        d = _object_data(bank, o, model_points[o], diameters[o], bool(symmetric.get(o, False)))
+        rng = np.random.default_rng([config.seed, o])
+        order = free[rng.permutation(len(free))]  # the seeded order in which equal candidates are met
+        cache: dict[tuple[int, ...], float] = {}
+
+        def score(members: Sequence[int]) -> float:
+            key = tuple(sorted(int(m) for m in members))
+            if key not in cache:
+                cache[key] = objective_value(bank.scheme, d, np.concatenate([np.asarray(key, np.int64), fixed]),
+                                             config)
+            return cache[key]
+
+        kp_cfg = SelectConfig(num_keypoints=1, objective="kp_err", seed=config.seed)
+        singles = sorted(order, key=lambda c: objective_value(bank.scheme, d, np.array([c]), kp_cfg))
+        pool = singles[:max(min(n, 3), min(config.init_pool, len(singles)))]
+        starts = [tuple(sorted(int(x) for x in c)) for c in itertools.combinations(pool, min(n, 3))]
+        beam = sorted(starts, key=lambda k: (score(k), k))[:config.beam]
+        start_value = score(beam[0])
+        while len(beam[0]) < n:
+            nxt: dict[tuple[int, ...], float] = {}
+            for b in beam:
+                for c in order:
+                    if c in b:
+                        continue
+                    key = tuple(sorted((*b, int(c))))
+                    if key not in nxt:
+                        nxt[key] = score(key)
+            beam = sorted(nxt, key=lambda k: (nxt[k], k))[:config.beam]
+        best = tuple(beam[0])
+        for _ in range(config.swap_passes):
+            improved = False
+            for i in range(len(best)):
+                for c in order:
+                    if c in best:
+                        continue
+                    cand = tuple(sorted((*best[:i], *best[i + 1:], int(c))))
+                    if score(cand) < score(best) - 1e-12:
+                        best, improved = cand, True
+                        break
+            if not improved:
+                break
+        out[o] = Selection(np.asarray(sorted(best), np.int64), score(best), start_value, len(cache))
+    return out
