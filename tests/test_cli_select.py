@@ -74,3 +74,53 @@ def test_select_with_a_network_trained_on_the_bank(bank_inputs, capsys):
     rc = main(["select", "--segments", str(base / "val.npz"), "--keypoints", str(other), "--bank",
                str(run / "regressor.pt"), "--num-keypoints", "3", "--out", str(base / "x.json"), "--no-progress"])
     assert rc == 2 and "not trained on the bank" in capsys.readouterr().err
+
+
+def test_error_model_recovers_the_oracle_and_feeds_the_oracle_back(bank_inputs, capsys):
+    base, ds = bank_inputs
+    out = base / "em"
+    rc = main(["error-model", "--segments", str(base / "train.npz"), "--keypoints", str(base / "bank.json"),
+               "--oracle", "--scheme", "offset", "--noise-mm", "2", "--noise-per-100mm", "8", "--noise-shared", "0.3",
+               "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "offset: sigma = " in printed
+    model = json.loads((out / "noise_model.json").read_text())
+    assert model["noise_per_100mm"] == pytest.approx(8.0, rel=0.3) and model["shared"] == pytest.approx(0.3, abs=0.15)
+    md = (out / "error_model.md").read_text()
+    for needle in ("Fitted oracle noise", "By bank family", "| shell_1.5 |", "| centre |", "W1"):
+        assert needle in md, needle
+    assert (out / "error_model.png").stat().st_size > 1000
+    # the fitted noise drives the oracle of select and pose-estimate
+    rc = main(["select", "--segments", str(base / "val.npz"), "--keypoints", str(base / "bank.json"), "--oracle",
+               "--scheme", "offset", "--noise-model", str(out / "noise_model.json"), "--num-keypoints", "3",
+               "--out", str(base / "sel_nm.json"), "--no-progress"])
+    assert rc == 0
+    assert json.loads((base / "sel_nm.json").read_text())["params"]["source"] == "oracle"
+    rc = main(["pose-estimate", "--segments", str(base / "val.npz"), "--keypoints", str(base / "sel_nm.json"),
+               "--scheme", "offset", "--oracle", "--noise-model", str(out / "noise_model.json"),
+               "--out", str(base / "est.csv"), "--no-progress"])
+    assert rc == 0 and (base / "est.csv").is_file()
+    capsys.readouterr()
+    # a noise model of another scheme, or beside the noise flags, is refused
+    rc = main(["pose-estimate", "--segments", str(base / "val.npz"), "--keypoints", str(base / "sel_nm.json"),
+               "--scheme", "radial", "--oracle", "--noise-model", str(out / "noise_model.json"),
+               "--out", str(base / "est2.csv"), "--no-progress"])
+    assert rc == 2 and "measured on 'offset' votes" in capsys.readouterr().err
+    rc = main(["select", "--segments", str(base / "val.npz"), "--keypoints", str(base / "bank.json"), "--oracle",
+               "--scheme", "offset", "--noise-model", str(out / "noise_model.json"), "--noise-mm", "3",
+               "--num-keypoints", "3", "--out", str(base / "x.json"), "--no-progress"])
+    assert rc == 2 and "drop --noise-mm" in capsys.readouterr().err
+
+
+def test_error_model_of_a_network(bank_inputs, capsys):
+    base, ds = bank_inputs
+    run = base / "bankrun"
+    if not (run / "regressor.pt").is_file():
+        assert main(["pose-train", "--segments", str(base / "train.npz"), "--keypoints", str(base / "bank.json"),
+                     "--scheme", "offset", "--preset", "tiny", "--out", str(run), "--no-progress"]) == 0
+    rc = main(["error-model", "--segments", str(base / "val.npz"), "--keypoints", str(base / "bank.json"),
+               "--bank", str(run / "regressor.pt"), "--out", str(base / "em_net")])
+    assert rc == 0
+    model = json.loads((base / "em_net" / "noise_model.json").read_text())
+    assert model["scheme"] == "offset" and model["source"] == str(run / "regressor.pt") and model["samples"] > 0

@@ -70,6 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--noise-shared", type=float, default=0.0,
                    help="oracle: fraction of the noise variance shared by all voters of a keypoint (correlated)")
     q.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
+    q.add_argument("--noise-model", type=Path,
+                   help="oracle: the noise fitted to a network by `keygnet error-model` (replaces the noise flags)")
     q.add_argument("--resolution-mm", type=float, default=5.0, help="radial: accumulator voxel (RCVPose: 5 mm)")
     q.add_argument("--bandwidth-mm", type=float, default=80.0, help="offset: MeanShift bandwidth (PVN3D 80, FFB6D 40)")
     q.add_argument("--hypotheses", type=int, default=128, help="vector: RANSAC hypotheses per round")
@@ -110,6 +112,36 @@ def _keypoints(args: argparse.Namespace, ds, scheme: str):
     kpset = load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids)
     add = None if args.centre == "auto" else args.centre == "yes"
     return kpset, scheme_keypoints(kpset.keypoints, model_centres(ds.models_info), scheme, add)
+
+
+def oracle_config_of(args: argparse.Namespace):
+    """The oracle noise of the flags, or of --noise-model (which may not be mixed with the noise flags)."""
+    from ..errors import ConfigError
+    from ..pose.error_model import NoiseModel
+    from ..pose.oracle import OracleConfig
+
+    path = getattr(args, "noise_model", None)
+    if path is None:
+        return OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed, args.noise_shared)
+    flags = [f for f, v in (("--noise-mm", args.noise_mm), ("--noise-per-100mm", args.noise_per_100mm),
+                            ("--noise-shared", args.noise_shared), ("--outliers", args.outliers)) if v]
+    if flags:
+        raise ConfigError(f"--noise-model {path} replaces the noise flags; drop {', '.join(flags)}")
+    if not getattr(args, "oracle", False):
+        raise ConfigError("--noise-model sets the oracle's noise: it needs --oracle")
+    return NoiseModel.load(path).oracle_config(args.seed)
+
+
+def check_noise_scheme(args: argparse.Namespace, scheme: str) -> None:
+    """A noise model measured on one scheme's network used for another's oracle would change the experiment."""
+    from ..errors import ConfigError
+    from ..pose.error_model import NoiseModel
+
+    path = getattr(args, "noise_model", None)
+    if path is not None:
+        m = NoiseModel.load(path)
+        if m.scheme != scheme:
+            raise ConfigError(f"--noise-model {path} was measured on {m.scheme!r} votes, not {scheme!r}")
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -159,7 +191,7 @@ def run_estimate(args: argparse.Namespace) -> int:
     from ..errors import ConfigError
     from ..fileio import check_writable, write_json
     from ..pose.fitting import PnPConfig
-    from ..pose.oracle import OracleConfig, OracleVotes
+    from ..pose.oracle import OracleVotes
     from ..pose.pipeline import PipelineConfig, estimate_poses, icp_model_points, tiebreak_model_points
     from ..pose.refine import RefineConfig
     from ..pose.regressor import VoteRegressor
@@ -172,7 +204,7 @@ def run_estimate(args: argparse.Namespace) -> int:
     voting = VotingConfig(RadialConfig(resolution_mm=args.resolution_mm, seed=args.seed),  # flags first, then data
                           OffsetConfig(bandwidth_mm=args.bandwidth_mm, seed=args.seed),
                           VectorConfig(hypotheses=args.hypotheses, inlier_cos=args.inlier_cos, seed=args.seed))
-    oracle = OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed, shared=args.noise_shared)
+    oracle = oracle_config_of(args)
     seg = SegmentSet.load(args.segments)
     ds = _dataset(args, seg)
     if args.regressor is not None:
@@ -189,6 +221,7 @@ def run_estimate(args: argparse.Namespace) -> int:
         from ..keypoints.io import load_keypoints
 
         scheme = _scheme(args, load_keypoints(args.keypoints).vote_type if args.scheme is None else args.scheme)
+        check_noise_scheme(args, scheme)
         _, kps = _keypoints(args, ds, scheme)
         source = OracleVotes(scheme, oracle)
     missing = sorted(set(seg.object_ids) - set(kps))

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .pose import check_noise_scheme, oracle_config_of
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from ..pose.schemes import scheme_names
@@ -70,7 +72,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (the network's votes)")
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--no-progress", action="store_true", help="no progress bars")
+    q.add_argument("--noise-model", type=Path, help="oracle: the noise fitted by `keygnet error-model` (replaces "
+                                                     "the four noise flags)")
     q.set_defaults(func=run_select)
+
+    e = sub.add_parser("error-model", help="measure a bank network's vote error and fit the oracle's noise to it",
+                       description="Predict the votes of every bank keypoint on validation segments and read their "
+                                   "errors as keypoint displacements (the oracle's terms): the noise sigma as a + b x "
+                                   "voter-keypoint distance, the part shared by a segment's voters, the outlier rate; "
+                                   "tables by distance, distance from the visible surface, visible fraction and bank "
+                                   "family; whether the paper's W1 criterion explains the error beyond distance. "
+                                   "Writes OUT/noise_model.json (for --noise-model), error_model.md / .json / .png.")
+    e.add_argument("--segments", type=Path, required=True, help="validation segments (.npz)")
+    e.add_argument("--dataset", type=Path, help="BOP dataset root (default: the one the cache was made from)")
+    e.add_argument("--keypoints", type=Path, required=True, help="the bank (keypoint file from `keygnet bank`)")
+    esrc = e.add_mutually_exclusive_group(required=True)
+    esrc.add_argument("--bank", type=Path, help="a vote network trained on the bank (RUN/regressor.pt)")
+    esrc.add_argument("--oracle", action="store_true", help="the oracle's votes (a check: the fit recovers its noise)")
+    e.add_argument("--scheme", choices=scheme_names(), help="voting scheme (required with --oracle)")
+    e.add_argument("--noise-mm", type=float, default=0.0, help="oracle: displacement sigma at distance 0 (mm)")
+    e.add_argument("--noise-per-100mm", type=float, default=0.0, help="oracle: sigma growth per 100 mm")
+    e.add_argument("--noise-shared", type=float, default=0.0, help="oracle: shared fraction of the noise variance")
+    e.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
+    e.add_argument("--noise-model", type=Path, help="oracle: a fitted noise model instead of the four noise flags")
+    e.add_argument("--bins", type=int, default=12, help="distance bins of the sigma fit (default 12)")
+    e.add_argument("--outlier-z", type=float, default=4.5, help="a residual beyond this many sigma is an outlier")
+    e.add_argument("--out", type=Path, required=True, help="output folder")
+    e.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (the network's votes)")
+    e.add_argument("--seed", type=int, default=0)
+    e.set_defaults(func=run_error_model)
 
 
 def run_bank(args: argparse.Namespace) -> int:
@@ -117,7 +147,7 @@ def run_select(args: argparse.Namespace) -> int:
     from ..fileio import check_writable
     from ..keypoints.bank import bank_from_keypoint_set
     from ..keypoints.io import KeypointSet, load_keypoints, save_keypoints
-    from ..pose.oracle import OracleConfig, OracleVotes
+    from ..pose.oracle import OracleVotes
     from ..pose.pipeline import PipelineConfig, tiebreak_model_points
     from ..pose.regressor import VoteRegressor
     from ..pose.schemes import get_scheme
@@ -130,7 +160,7 @@ def run_select(args: argparse.Namespace) -> int:
     check_number("", "--model-points", args.model_points, 3, integer=True)
     cfg = SelectConfig(num_keypoints=args.num_keypoints, objective=args.objective, beam=args.beam,
                        swap_passes=args.swap_passes, init_pool=args.init_pool, seed=args.seed)
-    oracle_cfg = OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed, args.noise_shared)
+    oracle_cfg = oracle_config_of(args)
     seg = SegmentSet.load(args.segments)
     ds = BopDataset(dataset_root_of(seg, args.dataset, args.segments))
     kpset = load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids)
@@ -154,6 +184,7 @@ def run_select(args: argparse.Namespace) -> int:
         if args.scheme is None:
             raise ConfigError("--oracle needs --scheme")
         scheme = args.scheme
+        check_noise_scheme(args, scheme)
         source = OracleVotes(scheme, oracle_cfg)
         kps = scheme_keypoints({o: bank.keypoints[o] for o in objs}, model_centres(ds.models_info), scheme)
     K = len(kps[objs[0]])
@@ -189,4 +220,75 @@ def run_select(args: argparse.Namespace) -> int:
         print(f"| {o} | {int(np.sum(seg.obj_ids == o))} | {show(v)} | {show(s0)} | "
               + ", ".join(f"{k} {n}" for k, n in fams.items()) + " |")
     print(f"wrote {args.out}")
+    return 0
+
+
+def run_error_model(args: argparse.Namespace) -> int:
+    import shlex
+    import sys
+
+    import numpy as np
+
+    from ..bop.dataset import BopDataset
+    from ..errors import ConfigError
+    from ..fileio import check_writable
+    from ..keypoints.bank import bank_from_keypoint_set
+    from ..keypoints.io import load_keypoints
+    from ..pose.error_model import cross_view_w1, fit_noise_model, w1_beyond_distance
+    from ..pose.error_report import write_error_report
+    from ..pose.oracle import OracleVotes
+    from ..pose.regressor import VoteRegressor
+    from ..pose.schemes import get_scheme
+    from ..pose.vote_targets import gt_keypoints_camera, model_centres, scheme_keypoints, segment_points_camera
+    from ..segments import SegmentSet, dataset_root_of
+    from ..validation import check_number
+
+    check_writable(args.out, directory=True)
+    check_number("", "--bins", args.bins, 2, 1000, integer=True)
+    check_number("", "--outlier-z", args.outlier_z, 1.0, 100.0)
+    oracle_cfg = oracle_config_of(args)
+    seg = SegmentSet.load(args.segments)
+    ds = BopDataset(dataset_root_of(seg, args.dataset, args.segments))
+    bank = bank_from_keypoint_set(load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids))
+    objs = sorted(int(o) for o in seg.object_ids)
+    missing = sorted(set(objs) - set(bank.keypoints))
+    if missing:
+        raise ConfigError(f"{args.keypoints}: the bank has no candidates for objects {missing} of the segments")
+    M = len(bank.families)
+    if args.bank is not None:
+        source = VoteRegressor.load(args.bank, device=args.device)
+        scheme = source.scheme
+        if args.scheme and args.scheme != scheme:
+            raise ConfigError(f"--bank: the network predicts {scheme!r} votes, not {args.scheme!r}")
+        kps = {int(o): np.asarray(v, np.float64) for o, v in source.keypoints.items()}
+        for o in objs:
+            if o not in kps or len(kps[o]) < M or not np.allclose(kps[o][:M], bank.keypoints[o], atol=1e-6):
+                raise ConfigError(f"--bank {args.bank}: the network was not trained on the bank {args.keypoints} "
+                                  f"(object {o}'s keypoints differ)")
+        label = str(args.bank)
+    else:
+        if args.scheme is None:
+            raise ConfigError("--oracle needs --scheme")
+        scheme = args.scheme
+        check_noise_scheme(args, scheme)
+        source = OracleVotes(scheme, oracle_cfg)
+        kps = scheme_keypoints({o: bank.keypoints[o] for o in objs}, model_centres(ds.models_info), scheme)
+        label = "oracle"
+    kps = {o: kps[o] for o in objs}
+    pred = source.predict(seg, kps)
+    pc, kc = segment_points_camera(seg), gt_keypoints_camera(seg, kps)
+    gt = get_scheme(scheme).gt_votes(pc, kc, seg.K)
+    model, samples = fit_noise_model(scheme, pred, gt, pc, kc, seg.K, seg.obj_ids, seg.visib_fract, args.bins,
+                                     args.outlier_z, source=label)
+    w1 = cross_view_w1(pc, kc, seg.obj_ids, seed=args.seed)
+    test = w1_beyond_distance(samples, w1)
+    paths = write_error_report(args.out, model, samples, bank.families, test,
+                               "keygnet " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    print(f"{scheme}: sigma = {model.noise_mm:.2f} + {model.noise_per_100mm:.2f} x d / 100 mm, shared "
+          f"{model.shared:.3f}, outliers {model.outlier_fraction:.4f} ({model.samples} residuals)")
+    r2d, r2w = test.get("r2_distance"), test.get("r2_distance_w1")
+    if r2d is not None:
+        print(f"W1 beyond distance: R^2 {r2d:.3f} -> {r2w:.3f} over {test['n']} keypoints")
+    for p in paths.values():
+        print(f"wrote {p}")
     return 0

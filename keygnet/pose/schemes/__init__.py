@@ -7,7 +7,7 @@ A scheme is one file (a `Scheme` subclass, see `base`) and one `register_scheme(
 from __future__ import annotations
 
 from ...errors import ConfigError
-from .base import KeypointErrors, PoseFit, Scheme, SegmentFrame, VoteErrorParts
+from .base import Displacements, KeypointErrors, PoseFit, Scheme, SegmentFrame, VoteErrorParts
 from .offset import OffsetScheme
 from .radial import RadialScheme
 from .vector import VectorScheme
@@ -51,5 +51,5 @@ register_scheme(RadialScheme())
 register_scheme(OffsetScheme())
 register_scheme(VectorScheme())
 
-__all__ = ["SCHEMES", "KeypointErrors", "OffsetScheme", "PoseFit", "RadialScheme", "Scheme", "SegmentFrame",
+__all__ = ["SCHEMES", "Displacements", "KeypointErrors", "OffsetScheme", "PoseFit", "RadialScheme", "Scheme", "SegmentFrame",
            "VectorScheme", "VoteErrorParts", "get_scheme", "register_scheme", "scheme_names", "unregister_scheme"]

@@ -22,6 +22,17 @@ from ..refine import RefineConfig, Refined
 from ..vote_accumulation import VotedKeypoints, VotingConfig
 
 
+class Displacements(NamedTuple):
+    """Vote errors seen as keypoint displacements (Scheme.displacement_residuals).
+
+    residuals: (S, K, N, C) mm, what each vote says the keypoint's displacement is along C directions
+    jacobian: (S, K, N, C, 3) those directions: residual_i = jacobian_i @ e_i to first order, e_i (3,) mm camera frame
+    """
+
+    residuals: np.ndarray
+    jacobian: np.ndarray
+
+
 class VoteErrorParts(NamedTuple):
     """A vote error and the part of it shared by a segment's voters, both in the scheme's `error_unit`.
 
@@ -138,6 +149,17 @@ class Scheme(ABC):
             return VoteErrorParts(float(np.mean(np.abs(e))), float(np.mean(np.abs(e.mean(axis=2)))))
         return VoteErrorParts(float(np.mean(np.linalg.norm(e, axis=-1))),
                               float(np.mean(np.linalg.norm(e.mean(axis=2), axis=-1))))
+
+    def displacement_residuals(self, pred_votes: np.ndarray, gt: np.ndarray, points_cam: np.ndarray,
+                               keypoints_cam: np.ndarray, K: np.ndarray | None) -> Displacements:
+        """The vote errors as displacements of the keypoint, in the oracle's noise model (keygnet.pose.oracle: voter
+        i votes exactly for k + e_i, e_i ~ N(0, sigma_i^2 I_3)): residuals r_i = J_i e_i to first order, with the
+        observation Jacobian J_i (Displacements). Default (the vote is the offset itself): r = pred - gt, J = I.
+        pred / gt votes (S, K, N[, D]); points (S, N, 3), keypoints (S, K, 3) camera mm."""
+        e = np.asarray(pred_votes, np.float64) - np.asarray(gt, np.float64)
+        if self.vote_dim != 3:
+            raise NotImplementedError(f"scheme {self.name!r}: no displacement model for {self.vote_dim}-D votes")
+        return Displacements(e, np.broadcast_to(np.eye(3), (*e.shape, 3)))
 
     def constant_vote(self, train_votes: np.ndarray) -> np.ndarray:
         """The best constant vote per keypoint (K[, D]) of training votes (S, K, N[, D]): the median."""

@@ -8,7 +8,7 @@ import torch
 from ... import vote_fields as V
 from ..refine import RefineConfig, Refined, refine_radial_pose
 from ..vote_accumulation import VotedKeypoints, VotingConfig, vote_radial
-from .base import Scheme
+from .base import Displacements, Scheme
 
 
 class RadialScheme(Scheme):
@@ -40,6 +40,15 @@ class RadialScheme(Scheme):
         """A radius uniform in [0, 2 x the largest radius of the keypoint] (S, K, N) mm."""
         rmax = distances.max(axis=-1, keepdims=True)
         return rng.random(distances.shape) * 2.0 * rmax
+
+    def displacement_residuals(self, pred_votes: np.ndarray, gt: np.ndarray, points_cam: np.ndarray,
+                               keypoints_cam: np.ndarray, K: np.ndarray | None) -> Displacements:
+        """The radius error (S, K, N, 1) mm; J = the unit direction from the voter to the keypoint (||k + e - p|| -
+        ||k - p|| ~ u . e)."""
+        r = (np.asarray(pred_votes, np.float64) - np.asarray(gt, np.float64))[..., None]
+        d = np.asarray(keypoints_cam, np.float64)[:, :, None, :] - np.asarray(points_cam, np.float64)[:, None, :, :]
+        u = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+        return Displacements(r, u[..., None, :])
 
     def vote(self, points_cam: np.ndarray, votes: np.ndarray, K: np.ndarray, model_keypoints: np.ndarray,
              voting: VotingConfig, model_points: np.ndarray | None = None) -> VotedKeypoints:

@@ -9,7 +9,7 @@ from ... import vote_fields as V
 from ...geometry import project
 from ..fitting import PnPConfig, solve_pnp
 from ..vote_accumulation import VotedKeypoints, VotingConfig, vote_vector
-from .base import KeypointErrors, PoseFit, Scheme, SegmentFrame, VoteErrorParts
+from .base import Displacements, KeypointErrors, PoseFit, Scheme, SegmentFrame, VoteErrorParts
 
 
 class VectorScheme(Scheme):
@@ -46,6 +46,26 @@ class VectorScheme(Scheme):
         k_uv = project(keypoints_disp.reshape(S, Kn * N, 3), K).reshape(S, Kn, N, 2)
         d = k_uv - p_uv[:, None, :, :]
         return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+
+    def displacement_residuals(self, pred_votes: np.ndarray, gt: np.ndarray, points_cam: np.ndarray,
+                               keypoints_cam: np.ndarray, K: np.ndarray | None) -> Displacements:
+        """The displacement across the ray (S, K, N, 1) mm at the keypoint's depth that turns the GT direction g into
+        the predicted one: signed angle x pixel distance to the keypoint x depth / focal length; J = (n_x, n_y, 0)
+        with n = (-g_y, g_x), the image-plane direction that displacement is along."""
+        if K is None:
+            raise ValueError("vector votes need the intrinsics K (S, 3, 3)")
+        p = np.asarray(pred_votes, np.float64)
+        g = np.asarray(gt, np.float64)
+        ang = np.arctan2(g[..., 0] * p[..., 1] - g[..., 1] * p[..., 0], np.sum(g * p, axis=-1))  # (S, K, N)
+        K = np.asarray(K, np.float64)
+        kc = np.asarray(keypoints_cam, np.float64)
+        p_uv = project(np.asarray(points_cam, np.float64), K)  # (S, N, 2)
+        k_uv = project(kc, K)  # (S, K, 2)
+        dist_px = np.linalg.norm(k_uv[:, :, None, :] - p_uv[:, None, :, :], axis=-1)
+        f = 0.5 * (K[:, 0, 0] + K[:, 1, 1])  # (S,)
+        lateral = ang * dist_px * (kc[..., 2] / f[:, None])[:, :, None]
+        J = np.stack([-g[..., 1], g[..., 0], np.zeros_like(ang)], -1)[..., None, :]  # (S, K, N, 1, 3)
+        return Displacements(lateral[..., None], J)
 
     def outlier_votes(self, rng: np.random.Generator, points_cam: np.ndarray, distances: np.ndarray) -> np.ndarray:
         """A uniformly random direction (S, K, N, 2)."""
