@@ -89,10 +89,10 @@ def test_tiny_rows_tables_and_plots(tiny_run):
     ded = [r for r in synth if r["keypoints"] == "fps/dedicated" and r["obj_id"] == "all"]
     assert len(ded) == 1 and ded[0]["mode"] == "mimo" and ded[0]["design"] == "confirm"
     assert ded[0]["kind"] == "heuristic/dedicated" and icp[0]["kind"] == "heuristic+icp"
-    # the dedicated (constant-lr) networks report the time to half their set's constant-vote floor
-    assert ded[0]["rel_target"] == 0.5 and ded[0]["baseline_err"] > 0 and ded[0]["val_err_rel"] > 0
+    # the dedicated (constant-lr) networks report the times to fractions of their set's constant-vote floor
+    assert ded[0]["baseline_err"] > 0 and ded[0]["val_err_rel"] > 0 and "time_to_90pct_floor_s" in ded[0]
     assert "Time to a validation error (constant lr)" in md
-    assert all("rel_target" not in r for r in synth if r.get("design") == "paired")
+    assert all("baseline_err" not in r for r in synth if r.get("design") == "paired")
     # a contrast never pairs rows of different designs or refinements
     assert all(("+icp" in c["a"]) == ("+icp" in c["b"]) and ("/dedicated" in c["a"]) == ("/dedicated" in c["b"])
                for c in json.loads((out / "contrasts.json").read_text()))
@@ -146,8 +146,8 @@ def test_tiny_resumes_without_retraining(tiny_run):
 
 @pytest.mark.slow
 def test_tiny_units_in_parallel_processes(tiny_run, tmp_path):
-    """--workers 2 runs the (scheme, mode) groups in spawned processes: the same units and rows as one process (up to
-    the float order of another thread count), each network trained once, by the worker that needs it."""
+    """--workers 2 runs the (scheme, mode, seed) groups in spawned processes: the same units and rows as one process
+    (up to the float order of another thread count), each network trained once, by the worker that needs it."""
     import shutil
 
     out = tmp_path / "tiny"
@@ -180,10 +180,13 @@ def test_group_order_costliest_first():
     from keygnet.bench.parallel import group_order, worker_threads
 
     p = get_preset("small")
-    groups = [(s, m) for s in ("radial", "offset", "vector") for m in ("oracle", "siso", "mimo")]
+    groups = [(s, m, None if m == "oracle" else 0) for s in ("radial", "offset", "vector")
+              for m in ("oracle", "siso", "mimo")]
     order = group_order(p, groups)
-    assert order[0] == ("offset", "mimo")  # the one with the confirming networks
-    assert [m for _, m in order[:3]] == ["mimo"] * 3 and [m for _, m in order[-3:]] == ["oracle"] * 3
+    assert order[0] == ("offset", "mimo", 0)  # the one with the confirming networks
+    assert [g[1] for g in order[:3]] == ["mimo"] * 3 and [g[1] for g in order[-3:]] == ["oracle"] * 3
+    v = group_order(get_preset("verdict"), [("radial", "mimo", s) for s in (2, 0, 1)] + [("offset", "mimo", 1)])
+    assert v == [("offset", "mimo", 1), ("radial", "mimo", 0), ("radial", "mimo", 1), ("radial", "mimo", 2)]
     assert sorted(order) == sorted(groups)
     assert worker_threads(p, 2) == 1 and worker_threads(p.with_overrides(num_threads=0), 1) >= 1
 

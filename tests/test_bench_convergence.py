@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from keygnet.bench.convergence import add_relative_times, baseline_floor, relative_time
+from keygnet.bench.convergence import RELATIVE_TARGETS, add_relative_times, baseline_floor, rel_key, relative_time
 from keygnet.pose.regressor import constant_baseline_error
 
 from test_pose_regressor import KEYPOINTS, tiny_segments
@@ -16,13 +16,14 @@ HIST = [{"epoch": 1, "step": 10, "elapsed_s": 1.0, "val_err": 9.0},
 
 
 def test_relative_time_is_time_to_a_fraction_of_the_floor():
-    r = relative_time(HIST, floor=10.0, fraction=0.5)
-    assert r["time_to_rel_error_s"] == 2.0 and r["steps_to_rel_error"] == 20
-    assert r["val_err_rel"] == pytest.approx(0.3) and r["baseline_err"] == 10.0 and r["rel_target"] == 0.5
-    assert relative_time(HIST, floor=10.0, fraction=0.2)["time_to_rel_error_s"] is None
+    r = relative_time(HIST, floor=10.0, fractions=(0.5, 0.2))
+    assert r[rel_key(0.5)] == 2.0 and rel_key(0.5) == "time_to_50pct_floor_s"
+    assert r["val_err_rel"] == pytest.approx(0.3) and r["baseline_err"] == 10.0
+    assert r[rel_key(0.2)] is None
     # the same history against a larger floor (farther keypoints: larger votes) reaches the fraction sooner
-    assert relative_time(HIST, floor=20.0, fraction=0.5)["time_to_rel_error_s"] == 1.0
-    assert relative_time(HIST, floor=float("nan"))["time_to_rel_error_s"] is None
+    assert relative_time(HIST, floor=20.0, fractions=(0.5,))[rel_key(0.5)] == 1.0
+    assert relative_time(HIST, floor=float("nan"))[rel_key(0.9)] is None
+    assert set(relative_time(HIST, 10.0)) == {"baseline_err", "val_err_rel", *map(rel_key, RELATIVE_TARGETS)}
 
 
 def test_baseline_floor_weights_objects_by_validation_segments():
@@ -45,7 +46,8 @@ def test_add_relative_times_fills_the_rows_of_units_with_a_history():
             "history": {"obj_000001": hist, "obj_000002": hist[:1]}}
     paired = {"rows": [{"scheme": "offset", "keypoints": "fps", "obj_id": "all"}], "history": {}}
     add_relative_times([mimo, siso, paired], seg, seg, {("offset", "fps"): KEYPOINTS})
-    assert mimo["rows"][0]["time_to_rel_error_s"] == 8.0 and mimo["rows"][0]["baseline_err"] == pytest.approx(floor)
-    assert "rel_target" not in mimo["rows"][1]  # one network for all objects: a unit-level figure, as train_s
-    assert siso["rows"][0]["time_to_rel_error_s"] is None  # object 2's network never got there
-    assert "rel_target" not in paired["rows"][0]
+    assert mimo["rows"][0][rel_key(0.5)] == 8.0 and mimo["rows"][0]["baseline_err"] == pytest.approx(floor)
+    assert mimo["rows"][0][rel_key(0.9)] == 4.0
+    assert "baseline_err" not in mimo["rows"][1]  # one network for all objects: a unit-level figure, as train_s
+    assert siso["rows"][0][rel_key(0.5)] is None  # object 2's network never got there
+    assert "baseline_err" not in paired["rows"][0]

@@ -143,19 +143,22 @@ def summary_table(rows: Sequence[Mapping[str, Any]], test: str) -> str:
 
 def convergence_table(rows: Sequence[Mapping[str, Any]], test: str) -> str:
     """Training time of the networks that kept their history (the confirming, constant-lr networks) to the fixed
-    validation error and to a fraction of their set's constant-vote floor (keygnet.bench.convergence)."""
-    sel = [r for r in rows if r["obj_id"] == "all" and r.get("test", "synth") == test and "rel_target" in r
+    validation error and to fractions of their set's constant-vote floor (keygnet.bench.convergence)."""
+    from .convergence import RELATIVE_TARGETS, rel_key
+
+    sel = [r for r in rows if r["obj_id"] == "all" and r.get("test", "synth") == test and "baseline_err" in r
            and r.get("refinement") is None]
     if not sel:
         return ""
-    lines = ["| scheme | keypoints | mode | floor | final val err | final / floor | s to fixed target | "
-             "s to fraction of floor |", "|---|---|---|---:|---:|---:|---:|---:|"]
+    fr = " | ".join(f"s to {f:g} floor" for f in RELATIVE_TARGETS)
+    lines = [f"| scheme | keypoints | mode | floor | final val err | final / floor | s to fixed target | {fr} |",
+             "|---|---|---|---:|---:|---:|---:|" + "---:|" * len(RELATIVE_TARGETS)]
     for r in sorted(sel, key=lambda r: (r["scheme"], r["mode"], r["keypoints"])):
-        tgt, frac = r.get("target_error"), r.get("rel_target")
+        tgt = r.get("target_error")
         lines.append(f"| {r['scheme']} | {r['keypoints']} | {r['mode']} | {_num(r.get('baseline_err'))} | "
                      f"{_num(r.get('val_err'))} | {_num(r.get('val_err_rel'), '.2f')} | "
                      f"{_num(r.get('time_to_error_s'), '.0f')}{'' if tgt is None else f' (≤ {tgt:g})'} | "
-                     f"{_num(r.get('time_to_rel_error_s'), '.0f')}{'' if frac is None else f' (≤ {frac:g} floor)'} |")
+                     + " | ".join(_num(r.get(rel_key(f)), '.0f') for f in RELATIVE_TARGETS) + " |")
     return "\n".join(lines)
 
 

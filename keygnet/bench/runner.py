@@ -368,12 +368,13 @@ def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
 
 
 def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progress: bool = True,
-              workers: int = 1, group: tuple[str, str] | None = None) -> BenchResult:
+              workers: int = 1, group: tuple[str, str, int | None] | None = None) -> BenchResult:
     """Run (or resume) the benchmark of a preset into OUT; write results.json, results.md and the plots.
 
     workers: processes for the data generation and, after the data and the keypoint sets, for the units: each
-    (scheme, mode) group of units runs in its own process (keygnet.bench.parallel; same files as one process).
-    group: only this (scheme, mode)'s units, and no results or report (a worker's task)."""
+    (scheme, mode, training seed) group of units runs in its own process (keygnet.bench.parallel; same files as one
+    process). group: only this (scheme, mode, seed)'s units (seed None: the oracle's), and no results or report (a
+    worker's task)."""
     from tqdm import tqdm
 
     from ..bop.dataset import BopDataset
@@ -430,15 +431,16 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     computed: list[str] = []
     trained: list[str] = []
     if group is not None:
-        units = [u for u in units if (u.scheme, u.mode) == tuple(group)]
+        units = [u for u in units if (u.scheme, u.mode, u.seed) == tuple(group)]
     elif workers > 1:
         from .parallel import run_groups
 
         missing = [(u, udir / f"{u.name(t[0])}.json") for u in units for t in tests
                    if not (udir / f"{u.name(t[0])}.json").is_file()]
-        groups = list(dict.fromkeys((u.scheme, u.mode) for u, _ in missing))
+        groups = list(dict.fromkeys((u.scheme, u.mode, u.seed) for u, _ in missing))
         if len(groups) > 1:
-            computed, trained = run_groups(out, preset, groups, workers, [p for _, p in missing], progress)
+            computed, trained = run_groups(run_group, out, preset, groups, workers, [p for _, p in missing],
+                                           progress)
     oracle_cfg = OracleConfig(preset.oracle_noise_mm, preset.oracle_noise_per_100mm, preset.oracle_outliers, seed,
                               preset.oracle_shared)
     networks = _Networks(preset, trn, val, sets, centres, scale, obj_ids, ndir, progress)
@@ -544,6 +546,17 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
         f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "computed": computed, "trained": trained,
                             "timings": timings}) + "\n")
     return result
+
+
+def run_group(out: str, preset: BenchPreset, group: tuple[str, str, int | None], threads: int
+              ) -> tuple[list[str], list[str]]:
+    """A worker's task (keygnet.bench.parallel): the group's units, resumed like any run, no report; returns (units
+    computed, networks trained)."""
+    from .. import jit
+
+    jit.set_threads(threads)
+    res = run_bench(out, preset, resume=True, progress=False, group=group)
+    return res.computed, res.trained
 
 
 class RealLmo(NamedTuple):
