@@ -94,10 +94,10 @@ def main() -> int:
     trn, val = data.train.split(preset.val_fraction, preset.data.seed)
     sch = get_scheme(args.scheme)
     n = args.num_keypoints or sch.num_keypoints
-    sets = {}
+    sets = {}  # the bench's sets, as families "set:<name>" (apart from the bank's own "fps" family)
     for kind in preset.net_sets:
         path = args.bench / "keypoints" / f"{args.scheme}_{set_name(args.scheme, kind)}.json"
-        sets[set_name(args.scheme, kind)] = dict(load_keypoints(path).keypoints)
+        sets[f"set:{set_name(args.scheme, kind)}"] = dict(load_keypoints(path).keypoints)
     cfg = BankConfig(seed=args.seed)
     bank = build_bank(ds, objs, cfg, sets)
     save_keypoints(out / "bank.json", bank_keypoint_set(bank, cfg, str(ds.root), list(sets)))
@@ -159,7 +159,7 @@ def main() -> int:
     oracle = OracleVotes(args.scheme, model.oracle_config(args.seed))
     bv_or = vote_bank(test, kps, oracle, pcfg, tmp, fixed=tuple(fixed), progress=True)
     or_ok = {name: _outcomes(bv_or, c, fixed, tpts, tinfo, objs) for name, c in cols.items()}
-    heur = set_name(args.scheme, "heuristic")
+    heur = f"set:{set_name(args.scheme, 'heuristic')}"
     rows = []
     for name in cols:
         ci = bootstrap_ci(net_ok[name])

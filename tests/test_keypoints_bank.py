@@ -75,6 +75,8 @@ def test_bank_config_and_extras_are_checked(lmo_root):
     objs = ds.obj_ids[:2]
     with pytest.raises(ConfigError, match="no keypoints for objects"):
         build_bank(ds, objs, BankConfig(fps=2, samples=1000), {"x": {objs[0]: np.zeros((2, 3))}})
+    with pytest.raises(ConfigError, match="name of a bank family"):
+        build_bank(ds, objs, BankConfig(fps=2, samples=1000), {"fps": {o: np.zeros((2, 3)) for o in objs}})
     with pytest.raises(ConfigError, match="different keypoint counts"):
         build_bank(ds, objs, BankConfig(fps=2, samples=1000), {"x": {objs[0]: np.zeros((2, 3)),
                                                                      objs[1]: np.zeros((3, 3))}})

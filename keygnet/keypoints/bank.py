@@ -121,7 +121,10 @@ def build_bank(ds: Any, obj_ids: Sequence[int], config: BankConfig = BankConfig(
     """The bank of every object of a BopDataset: the families of `config`, then each extra set (name -> {obj_id:
     (K, 3) mm}, the same K for every object, every object present) appended in the given order."""
     extra = dict(extra or {})
+    own = {"fps", *(f"shell_{r:g}" for r in config.shells), *(f"box_x{s:g}" for s in config.box_scales)}
     for name, sets in extra.items():
+        if name in own:
+            raise ConfigError(f"build_bank: extra set {name!r} has the name of a bank family; name it apart")
         missing = [o for o in obj_ids if int(o) not in {int(k) for k in sets}]
         if missing:
             raise ConfigError(f"build_bank: extra set {name!r} has no keypoints for objects {missing}")
