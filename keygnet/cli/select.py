@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any, NamedTuple
 
 from .pose import check_noise_scheme, oracle_config_of
 
@@ -103,6 +104,62 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.set_defaults(func=run_error_model)
 
 
+class _BankInputs(NamedTuple):
+    seg: Any  # SegmentSet
+    ds: Any  # BopDataset
+    bank: Any  # KeypointBank
+    objs: list[int]
+    source: Any  # VoteRegressor or OracleVotes
+    scheme: str
+    keypoints: dict[int, Any]  # {obj_id: (K, 3) mm}: the bank's M candidates, then the fixed columns (the centre)
+    label: str
+
+
+def _bank_inputs(args: argparse.Namespace) -> _BankInputs:
+    """The segments, dataset and bank of --segments / --keypoints, and the vote source: the network of --bank (it
+    must have been trained on this bank) or the oracle (--oracle, --scheme, its noise flags or --noise-model)."""
+    import numpy as np
+
+    from ..bop.dataset import BopDataset
+    from ..errors import ConfigError
+    from ..keypoints.bank import bank_from_keypoint_set
+    from ..keypoints.io import load_keypoints
+    from ..pose.oracle import OracleVotes
+    from ..pose.regressor import VoteRegressor
+    from ..pose.vote_targets import model_centres, scheme_keypoints
+    from ..segments import SegmentSet, dataset_root_of
+
+    oracle_cfg = oracle_config_of(args)
+    seg = SegmentSet.load(args.segments)
+    ds = BopDataset(dataset_root_of(seg, args.dataset, args.segments))
+    bank = bank_from_keypoint_set(load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids))
+    objs = sorted(int(o) for o in seg.object_ids)
+    missing = sorted(set(objs) - set(bank.keypoints))
+    if missing:
+        raise ConfigError(f"{args.keypoints}: the bank has no candidates for objects {missing} of the segments")
+    M = len(bank.families)
+    if args.bank is not None:
+        source = VoteRegressor.load(args.bank, device=args.device)
+        scheme = source.scheme
+        if args.scheme and args.scheme != scheme:
+            raise ConfigError(f"--bank: the network predicts {scheme!r} votes, not {args.scheme!r}")
+        kps = {int(o): np.asarray(v, np.float64) for o, v in source.keypoints.items()}
+        for o in objs:
+            if o not in kps or len(kps[o]) < M or not np.allclose(kps[o][:M], bank.keypoints[o], atol=1e-6):
+                raise ConfigError(f"--bank {args.bank}: the network was not trained on the bank {args.keypoints} "
+                                  f"(object {o}'s keypoints differ)")
+        label = str(args.bank)
+    else:
+        if args.scheme is None:
+            raise ConfigError("--oracle needs --scheme")
+        scheme = args.scheme
+        check_noise_scheme(args, scheme)
+        source = OracleVotes(scheme, oracle_cfg)
+        kps = scheme_keypoints({o: bank.keypoints[o] for o in objs}, model_centres(ds.models_info), scheme)
+        label = "oracle"
+    return _BankInputs(seg, ds, bank, objs, source, scheme, {o: kps[o] for o in objs}, label)
+
+
 def run_bank(args: argparse.Namespace) -> int:
     from ..bop.dataset import BopDataset
     from ..errors import ConfigError
@@ -142,51 +199,20 @@ def run_bank(args: argparse.Namespace) -> int:
 def run_select(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ..bop.dataset import BopDataset
-    from ..errors import ConfigError
     from ..fileio import check_writable
-    from ..keypoints.bank import bank_from_keypoint_set
-    from ..keypoints.io import KeypointSet, load_keypoints, save_keypoints
-    from ..pose.oracle import OracleVotes
+    from ..keypoints.io import KeypointSet, save_keypoints
     from ..pose.pipeline import PipelineConfig, tiebreak_model_points
-    from ..pose.regressor import VoteRegressor
     from ..pose.schemes import get_scheme
     from ..pose.selection import SelectConfig, select_subsets, vote_bank
-    from ..pose.vote_targets import model_centres, scheme_keypoints
-    from ..segments import SegmentSet, dataset_root_of
     from ..validation import check_number
 
     check_writable(args.out)
     check_number("", "--model-points", args.model_points, 3, integer=True)
     cfg = SelectConfig(num_keypoints=args.num_keypoints, objective=args.objective, beam=args.beam,
                        swap_passes=args.swap_passes, init_pool=args.init_pool, seed=args.seed)
-    oracle_cfg = oracle_config_of(args)
-    seg = SegmentSet.load(args.segments)
-    ds = BopDataset(dataset_root_of(seg, args.dataset, args.segments))
-    kpset = load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids)
-    bank = bank_from_keypoint_set(kpset)
+    inp = _bank_inputs(args)
+    seg, ds, bank, objs, source, scheme, kps = inp[:7]
     M = len(bank.families)
-    objs = sorted(int(o) for o in seg.object_ids)
-    missing = sorted(set(objs) - set(bank.keypoints))
-    if missing:
-        raise ConfigError(f"{args.keypoints}: the bank has no candidates for objects {missing} of the segments")
-    if args.bank is not None:
-        source = VoteRegressor.load(args.bank, device=args.device)
-        scheme = source.scheme
-        if args.scheme and args.scheme != scheme:
-            raise ConfigError(f"--bank: the network predicts {scheme!r} votes, not {args.scheme!r}")
-        kps = {int(o): np.asarray(v, np.float64) for o, v in source.keypoints.items()}
-        for o in objs:
-            if o not in kps or len(kps[o]) < M or not np.allclose(kps[o][:M], bank.keypoints[o], atol=1e-6):
-                raise ConfigError(f"--bank {args.bank}: the network was not trained on the bank {args.keypoints} "
-                                  f"(object {o}'s keypoints differ)")
-    else:
-        if args.scheme is None:
-            raise ConfigError("--oracle needs --scheme")
-        scheme = args.scheme
-        check_noise_scheme(args, scheme)
-        source = OracleVotes(scheme, oracle_cfg)
-        kps = scheme_keypoints({o: bank.keypoints[o] for o in objs}, model_centres(ds.models_info), scheme)
     K = len(kps[objs[0]])
     voted = vote_bank(seg, {o: kps[o] for o in objs}, source, PipelineConfig(scheme=scheme),
                       model_points=tiebreak_model_points(ds, objs, seed=args.seed)
@@ -199,7 +225,7 @@ def run_select(args: argparse.Namespace) -> int:
     sch = get_scheme(scheme)
     out = KeypointSet({o: bank.keypoints[o][chosen[o].indices] for o in objs}, "select", sch.vote_type, args.seed,
                       str(ds.root),
-                      {"bank": str(args.keypoints), "source": "oracle" if args.bank is None else str(args.bank),
+                      {"bank": str(args.keypoints), "source": inp.label,
                        "scheme": scheme, "objective": cfg.objective, "num_keypoints": cfg.num_keypoints,
                        "beam": cfg.beam, "swap_passes": cfg.swap_passes, "init_pool": cfg.init_pool,
                        "fixed_columns": K - M, "segments": str(args.segments),
@@ -227,54 +253,18 @@ def run_error_model(args: argparse.Namespace) -> int:
     import shlex
     import sys
 
-    import numpy as np
-
-    from ..bop.dataset import BopDataset
-    from ..errors import ConfigError
     from ..fileio import check_writable
-    from ..keypoints.bank import bank_from_keypoint_set
-    from ..keypoints.io import load_keypoints
     from ..pose.error_model import cross_view_w1, fit_noise_model, w1_beyond_distance
     from ..pose.error_report import write_error_report
-    from ..pose.oracle import OracleVotes
-    from ..pose.regressor import VoteRegressor
     from ..pose.schemes import get_scheme
-    from ..pose.vote_targets import gt_keypoints_camera, model_centres, scheme_keypoints, segment_points_camera
-    from ..segments import SegmentSet, dataset_root_of
+    from ..pose.vote_targets import gt_keypoints_camera, segment_points_camera
     from ..validation import check_number
 
     check_writable(args.out, directory=True)
     check_number("", "--bins", args.bins, 2, 1000, integer=True)
     check_number("", "--outlier-z", args.outlier_z, 1.0, 100.0)
-    oracle_cfg = oracle_config_of(args)
-    seg = SegmentSet.load(args.segments)
-    ds = BopDataset(dataset_root_of(seg, args.dataset, args.segments))
-    bank = bank_from_keypoint_set(load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids))
-    objs = sorted(int(o) for o in seg.object_ids)
-    missing = sorted(set(objs) - set(bank.keypoints))
-    if missing:
-        raise ConfigError(f"{args.keypoints}: the bank has no candidates for objects {missing} of the segments")
-    M = len(bank.families)
-    if args.bank is not None:
-        source = VoteRegressor.load(args.bank, device=args.device)
-        scheme = source.scheme
-        if args.scheme and args.scheme != scheme:
-            raise ConfigError(f"--bank: the network predicts {scheme!r} votes, not {args.scheme!r}")
-        kps = {int(o): np.asarray(v, np.float64) for o, v in source.keypoints.items()}
-        for o in objs:
-            if o not in kps or len(kps[o]) < M or not np.allclose(kps[o][:M], bank.keypoints[o], atol=1e-6):
-                raise ConfigError(f"--bank {args.bank}: the network was not trained on the bank {args.keypoints} "
-                                  f"(object {o}'s keypoints differ)")
-        label = str(args.bank)
-    else:
-        if args.scheme is None:
-            raise ConfigError("--oracle needs --scheme")
-        scheme = args.scheme
-        check_noise_scheme(args, scheme)
-        source = OracleVotes(scheme, oracle_cfg)
-        kps = scheme_keypoints({o: bank.keypoints[o] for o in objs}, model_centres(ds.models_info), scheme)
-        label = "oracle"
-    kps = {o: kps[o] for o in objs}
+    inp = _bank_inputs(args)
+    seg, bank, source, scheme, kps, label = inp.seg, inp.bank, inp.source, inp.scheme, inp.keypoints, inp.label
     pred = source.predict(seg, kps)
     pc, kc = segment_points_camera(seg), gt_keypoints_camera(seg, kps)
     gt = get_scheme(scheme).gt_votes(pc, kc, seg.K)
