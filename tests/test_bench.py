@@ -176,6 +176,39 @@ def test_tiny_units_in_parallel_processes(tiny_run, tmp_path):
                 assert a[k].get(m) == pytest.approx(b[k][m], rel=1e-5, abs=1e-9), (k, m)
 
 
+def _task(out, preset, group, threads):
+    return [f"{group[0]}-{group[1]}-{group[2]}"], [f"net-{group[0]}"] if group[1] != "oracle" else []
+
+
+def test_run_groups_workers_die_with_the_parent_and_results_come_in_group_order(monkeypatch, tmp_path):
+    """The pool's workers ask to be killed with the parent (keygnet.procs.die_with_parent: a killed run leaves none
+    writing on), get the preset's threads, and the groups' results come back costliest group first."""
+    import concurrent.futures as cf
+
+    from keygnet.bench import parallel
+    from keygnet.procs import die_with_parent
+
+    seen = {}
+
+    class Inline(cf.Executor):
+        def __init__(self, **kw):
+            seen.update(kw)
+
+        def submit(self, fn, *args):
+            f = cf.Future()
+            f.set_result(fn(*args))
+            seen.setdefault("threads", args[-1])
+            return f
+
+    monkeypatch.setattr(parallel.cf, "ProcessPoolExecutor", Inline)
+    p = get_preset("small")
+    comp, trained = parallel.run_groups(_task, tmp_path, p, [("radial", "oracle", None), ("offset", "siso", 0),
+                                                              ("offset", "mimo", 0)], 2, progress=False)
+    assert seen["initializer"] is die_with_parent and seen["max_workers"] == 2 and seen["threads"] == 1
+    assert comp == ["offset-mimo-0", "offset-siso-0", "radial-oracle-None"]
+    assert trained == ["net-offset", "net-offset"]
+
+
 def test_group_order_costliest_first():
     from keygnet.bench.parallel import group_order, worker_threads
 

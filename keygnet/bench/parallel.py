@@ -58,7 +58,10 @@ def run_groups(task: Callable[[str, BenchPreset, Group, int], tuple[list[str], l
     trained: list[str] = []
     bar = tqdm(total=len(expected), desc=f"benchmark units ({workers} processes)", unit="unit",
                disable=not progress)
-    with cf.ProcessPoolExecutor(max_workers=max(1, int(workers)), mp_context=mp.get_context("spawn")) as pool:
+    from ..procs import die_with_parent
+
+    with cf.ProcessPoolExecutor(max_workers=max(1, int(workers)), mp_context=mp.get_context("spawn"),
+                                initializer=die_with_parent) as pool:
         futures = {pool.submit(task, str(out), preset, g, threads): g for g in order}
         pending = set(futures)
         while pending:
