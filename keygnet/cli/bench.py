@@ -31,8 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="voting schemes to run (default: all registered)")
     p.add_argument("--no-resume", dest="resume", action="store_false",
                    help="refuse to reuse a folder that already holds a run (default: resume it)")
-    p.add_argument("--workers", type=int, default=1, help="processes for the data generation and then for the units, one (scheme, mode) group per "
-                        "process with the threads shared out (default 1)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes for the data generation and then for the units, one (scheme, mode, training "
+                        "seed) group per process with the threads shared out (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run, resume=True)
 

@@ -25,6 +25,17 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def add_oracle_noise_flags(p: argparse.ArgumentParser) -> None:
+    """The oracle's noise flags (read by `oracle_config_of`): the four noise parameters, or a fitted noise model."""
+    p.add_argument("--noise-mm", type=float, default=0.0, help="oracle: displacement sigma at distance 0 (mm)")
+    p.add_argument("--noise-per-100mm", type=float, default=0.0, help="oracle: sigma growth per 100 mm of distance")
+    p.add_argument("--noise-shared", type=float, default=0.0,
+                   help="oracle: fraction of the noise variance shared by all voters of a keypoint (correlated)")
+    p.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
+    p.add_argument("--noise-model", type=Path,
+                   help="oracle: the noise fitted to a network by `keygnet error-model` (replaces the noise flags)")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("pose-train", help="train the per-point vote regressor (SISO or MIMO) of one voting scheme",
                        description="Train a small point network that predicts, for every point of a segment (camera "
@@ -65,13 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--oracle", action="store_true", help="GT votes + noise instead of a network")
     q.add_argument("--keypoints", type=Path, help="keypoint file (required with --oracle; default: the regressor's)")
     q.add_argument("--out", type=Path, required=True, help="results CSV")
-    q.add_argument("--noise-mm", type=float, default=0.0, help="oracle: displacement sigma at distance 0 (mm)")
-    q.add_argument("--noise-per-100mm", type=float, default=0.0, help="oracle: sigma growth per 100 mm of distance")
-    q.add_argument("--noise-shared", type=float, default=0.0,
-                   help="oracle: fraction of the noise variance shared by all voters of a keypoint (correlated)")
-    q.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
-    q.add_argument("--noise-model", type=Path,
-                   help="oracle: the noise fitted to a network by `keygnet error-model` (replaces the noise flags)")
+    add_oracle_noise_flags(q)
     q.add_argument("--resolution-mm", type=float, default=5.0, help="radial: accumulator voxel (RCVPose: 5 mm)")
     q.add_argument("--bandwidth-mm", type=float, default=80.0, help="offset: MeanShift bandwidth (PVN3D 80, FFB6D 40)")
     q.add_argument("--hypotheses", type=int, default=128, help="vector: RANSAC hypotheses per round")

@@ -12,11 +12,10 @@ import argparse
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from .pose import check_noise_scheme, oracle_config_of
+from .pose import add_oracle_noise_flags, check_noise_scheme, oracle_config_of
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..pose.schemes import scheme_names
     from ..pose.selection import OBJECTIVES
 
     p = sub.add_parser("bank", help="a bank of candidate keypoints per object (surface, shells, box corners)",
@@ -47,15 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "the scheme votes for it) minimises the objective: beam search from the best "
                                    "triple, then swaps. Writes the chosen keypoints as a keypoint file for `export`, "
                                    "`pose-train` and the benchmark.")
-    q.add_argument("--segments", type=Path, required=True,
-                   help="validation segments (.npz; not the ones the bank's network trained on)")
-    q.add_argument("--dataset", type=Path, help="BOP dataset root (default: the one the cache was made from)")
-    q.add_argument("--keypoints", type=Path, required=True, help="the bank (keypoint file from `keygnet bank`)")
-    src = q.add_mutually_exclusive_group(required=True)
-    src.add_argument("--bank", type=Path, help="a vote network trained on the bank (RUN/regressor.pt)")
-    src.add_argument("--oracle", action="store_true", help="GT votes + noise instead of a network")
-    q.add_argument("--scheme", choices=scheme_names(), help="voting scheme (default: the network's; required with "
-                                                            "--oracle)")
+    _add_bank_source(q)
     q.add_argument("--num-keypoints", type=int, required=True, help="keypoints per object (centre not counted)")
     q.add_argument("--objective", choices=OBJECTIVES, default="add_s",
                    help="add_s: ADD(S) recall at 0.1 d (default); add_s_auc: area under its curve to 0.5 d; kp_err: "
@@ -66,15 +57,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="starting triples are drawn from the candidates with the smallest keypoint errors (default 12)")
     q.add_argument("--model-points", type=int, default=1000, help="eval-model vertices for ADD(S) (default 1000)")
     q.add_argument("--out", type=Path, required=True, help="output keypoint file (.json)")
-    q.add_argument("--noise-mm", type=float, default=0.0, help="oracle: displacement sigma at distance 0 (mm)")
-    q.add_argument("--noise-per-100mm", type=float, default=0.0, help="oracle: sigma growth per 100 mm")
-    q.add_argument("--noise-shared", type=float, default=0.0, help="oracle: shared fraction of the noise variance")
-    q.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
-    q.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (the network's votes)")
-    q.add_argument("--seed", type=int, default=0)
     q.add_argument("--no-progress", action="store_true", help="no progress bars")
-    q.add_argument("--noise-model", type=Path, help="oracle: the noise fitted by `keygnet error-model` (replaces "
-                                                     "the four noise flags)")
     q.set_defaults(func=run_select)
 
     e = sub.add_parser("error-model", help="measure a bank network's vote error and fit the oracle's noise to it",
@@ -84,24 +67,30 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "tables by distance, distance from the visible surface, visible fraction and bank "
                                    "family; whether the paper's W1 criterion explains the error beyond distance. "
                                    "Writes OUT/noise_model.json (for --noise-model), error_model.md / .json / .png.")
-    e.add_argument("--segments", type=Path, required=True, help="validation segments (.npz)")
-    e.add_argument("--dataset", type=Path, help="BOP dataset root (default: the one the cache was made from)")
-    e.add_argument("--keypoints", type=Path, required=True, help="the bank (keypoint file from `keygnet bank`)")
-    esrc = e.add_mutually_exclusive_group(required=True)
-    esrc.add_argument("--bank", type=Path, help="a vote network trained on the bank (RUN/regressor.pt)")
-    esrc.add_argument("--oracle", action="store_true", help="the oracle's votes (a check: the fit recovers its noise)")
-    e.add_argument("--scheme", choices=scheme_names(), help="voting scheme (required with --oracle)")
-    e.add_argument("--noise-mm", type=float, default=0.0, help="oracle: displacement sigma at distance 0 (mm)")
-    e.add_argument("--noise-per-100mm", type=float, default=0.0, help="oracle: sigma growth per 100 mm")
-    e.add_argument("--noise-shared", type=float, default=0.0, help="oracle: shared fraction of the noise variance")
-    e.add_argument("--outliers", type=float, default=0.0, help="oracle: fraction of random votes")
-    e.add_argument("--noise-model", type=Path, help="oracle: a fitted noise model instead of the four noise flags")
+    _add_bank_source(e)
     e.add_argument("--bins", type=int, default=12, help="distance bins of the sigma fit (default 12)")
     e.add_argument("--outlier-z", type=float, default=4.5, help="a residual beyond this many sigma is an outlier")
     e.add_argument("--out", type=Path, required=True, help="output folder")
-    e.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (the network's votes)")
-    e.add_argument("--seed", type=int, default=0)
     e.set_defaults(func=run_error_model)
+
+
+def _add_bank_source(p: argparse.ArgumentParser) -> None:
+    """The flags `_bank_inputs` reads: the validation segments, the bank, and its votes' source (a network trained
+    on the bank, or the oracle with its noise flags)."""
+    from ..pose.schemes import scheme_names
+
+    p.add_argument("--segments", type=Path, required=True,
+                   help="validation segments (.npz; not the ones the bank's network trained on)")
+    p.add_argument("--dataset", type=Path, help="BOP dataset root (default: the one the cache was made from)")
+    p.add_argument("--keypoints", type=Path, required=True, help="the bank (keypoint file from `keygnet bank`)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--bank", type=Path, help="a vote network trained on the bank (RUN/regressor.pt)")
+    src.add_argument("--oracle", action="store_true", help="GT votes + noise instead of a network")
+    p.add_argument("--scheme", choices=scheme_names(), help="voting scheme (default: the network's; required with "
+                                                            "--oracle)")
+    add_oracle_noise_flags(p)
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (the network's votes)")
+    p.add_argument("--seed", type=int, default=0)
 
 
 class _BankInputs(NamedTuple):
