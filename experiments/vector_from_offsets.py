@@ -90,8 +90,10 @@ def main() -> int:
                                   _Directions(off_net, cols)),
                                  ("offset network -> offset voting", "offset", _Columns(off_net, cols))):
         res = estimate_poses(test, kps, source, PipelineConfig(scheme=scheme), progress=True)
-        bv = BankVoted(scheme, test.obj_ids, np.asarray(res.keypoints_voted, float), np.asarray(res.keypoints_gt, float),
-                       {o: kps[o] for o in objs}, test.R_m2c, test.t_m2c, test.K, ())
+        bv = BankVoted(scheme, test.obj_ids, np.asarray(res.keypoints_voted, float),
+                       np.asarray(res.kp_err_px if scheme == "vector" else res.kp_err_mm, float),
+                       {o: kps[o] for o in objs}, test.R_m2c, test.t_m2c,
+                       test.K, ())
         ok = np.zeros(len(test), bool)
         for o in objs:
             m = np.flatnonzero(test.obj_ids == o)

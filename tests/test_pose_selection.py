@@ -18,7 +18,7 @@ from keygnet.pose.pipeline import PipelineConfig
 from keygnet.pose.schemes import get_scheme
 from keygnet.pose.selection import (SelectConfig, _fit, _object_data, add_s_errors, objective_value,
                                     select_subsets, vote_bank)
-from keygnet.pose.vote_targets import model_centres, scheme_keypoints
+from keygnet.pose.vote_targets import gt_keypoints_camera, model_centres, scheme_keypoints
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +54,10 @@ def _voted(lmo_bank, scheme="offset"):
 def test_batched_fit_and_add_match_the_pipeline_and_metrics(lmo_bank):
     ds, seg, bank, pts = lmo_bank
     bv = _voted(lmo_bank)
+    # the keypoint errors are the voted keypoints' distances to the GT-posed ones
+    kps = scheme_keypoints(bank.keypoints, model_centres(ds.models_info), "offset")
+    np.testing.assert_allclose(bv.errors, np.linalg.norm(bv.voted - gt_keypoints_camera(seg, kps), axis=-1),
+                               rtol=1e-9)
     o = int(seg.object_ids[0])
     for sym in (False, True):
         d = _object_data(bv, o, pts[o], ds.models_info[o].diameter, sym)

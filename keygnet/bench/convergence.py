@@ -4,8 +4,8 @@ A fixed error in mm is not a fair target across keypoint sets: keypoints farther
 votes and larger vote errors for any network (in the `small` run FPS reached 50 mm after 92 s and KeyGNet, whose
 keypoints lie ~1.2 diameters out, never did). The normalised target is a fraction of the set's own constant-vote
 floor (`keygnet.pose.regressor.constant_baseline_error`: the error of predicting each object's median training
-vote): "time to get to 80 % of the floor" compares sets on their own scale, at several fractions. The validation error of
-a network's history is a mean over its validation segments, so the floor is weighted the same way.
+vote): "time to get to 80 % of the floor" compares sets on their own scale, at several fractions. The validation
+error of a network's history is a mean over its validation segments, so the floor is weighted the same way.
 """
 
 from __future__ import annotations

@@ -129,8 +129,9 @@ def _evaluate(ds, split: str, test: SegmentSet, kps: Mapping[int, np.ndarray], s
               csv: Path, preset: BenchPreset, model_points, progress: bool, refine=None) -> Evaluation:
     """Poses of the test segments, their BOP CSV and the BOP 19 + ADD(S) scores (targets of the test objects).
 
-    refine: a refiner (its `_RefinerVotes`); its `preset.refiner_iterations_of(scheme)` passes (keygnet.pose.iterative
-    .refine_poses, with the flip search when `preset.refiner_flips`) start from the first poses."""
+    refine: a refiner (its `_RefinerVotes`); its `preset.refiner_iterations_of(scheme)` passes
+    (keygnet.pose.iterative.refine_poses, with the flip search when `preset.refiner_flips`) start from the first
+    poses."""
     from ..pose.pipeline import PipelineConfig, estimate_poses
     from ..pose.schemes import get_scheme
     from ..pose.vote_targets import gt_keypoints_camera, segment_points_camera
@@ -435,8 +436,8 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     elif workers > 1:
         from .parallel import run_groups
 
-        missing = [(u, udir / f"{u.name(t[0])}.json") for u in units for t in tests
-                   if not (udir / f"{u.name(t[0])}.json").is_file()]
+        paths = [(u, udir / f"{u.name(t[0])}.json") for u in units for t in tests]
+        missing = [(u, p) for u, p in paths if not p.is_file()]
         groups = list(dict.fromkeys((u.scheme, u.mode, u.seed) for u, _ in missing))
         if len(groups) > 1:
             computed, trained = run_groups(run_group, out, preset, groups, workers, [p for _, p in missing],

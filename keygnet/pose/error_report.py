@@ -30,7 +30,8 @@ def family_table(samples: VoteErrorSamples, families: Sequence[str]) -> list[dic
         sh, pv = samples.shared[:, cols], samples.per_voter[:, cols]
         out.append({"family": f, "candidates": len(cols), "distance_mm": float(np.nanmean(samples.distance[:, cols])),
                     "surface_mm": float(np.nanmean(samples.surface[:, cols])),
-                    "shared_mm": float(np.sqrt(np.nanmean(sh ** 2))), "per_voter_mm": float(np.sqrt(np.nanmean(pv ** 2))),
+                    "shared_mm": float(np.sqrt(np.nanmean(sh ** 2))),
+                    "per_voter_mm": float(np.sqrt(np.nanmean(pv ** 2))),
                     "outliers": float(np.nanmean(samples.outliers[:, cols]))})
     return out
 
@@ -59,7 +60,8 @@ def write_error_report(out: Path, model: NoiseModel, samples: VoteErrorSamples, 
               "| distance mm | residuals | sigma mm | fit mm |", "|---|---:|---:|---:|"]
     for lo, hi, n, sig in model.bins:
         mid = 0.5 * (lo + hi)
-        lines.append(f"| {lo:.0f}–{hi:.0f} | {n} | {sig:.2f} | {model.noise_mm + model.noise_per_100mm * mid / 100:.2f} |")
+        fit = model.noise_mm + model.noise_per_100mm * mid / 100
+        lines.append(f"| {lo:.0f}–{hi:.0f} | {n} | {sig:.2f} | {fit:.2f} |")
     lines += ["", "Per segment and keypoint, by mean voter-keypoint distance:", "",
               *_rows_md(binned_table(samples, "distance"), "distance", "mm"), "",
               "By the keypoint's distance from the visible surface (its nearest voter):", "",
@@ -76,7 +78,8 @@ def write_error_report(out: Path, model: NoiseModel, samples: VoteErrorSamples, 
     lines += ["", "Does W1 (cross-view similarity of a keypoint's voter distances, the paper's criterion) explain "
               "the vote error beyond the distance? Per (object, keypoint), the total error regressed on the mean "
               "distance, then on distance and W1:", "",
-              "| keypoints | R² distance | R² distance + W1 | Spearman(W1, residual) | p |", "|---:|---:|---:|---:|---:|",
+              "| keypoints | R² distance | R² distance + W1 | Spearman(W1, residual) | p |",
+              "|---:|---:|---:|---:|---:|",
               f"| {w1_test.get('n')} | {fmt(w1_test.get('r2_distance'))} | {fmt(w1_test.get('r2_distance_w1'))} | "
               f"{fmt(w1_test.get('w1_residual_spearman'))} | {fmt(w1_test.get('p_value'), '.3g')} |", ""]
     (out / "error_model.md").write_text("\n".join(lines) + "\n")

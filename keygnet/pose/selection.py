@@ -60,7 +60,7 @@ class BankVoted(NamedTuple):
     scheme: the voting scheme
     obj_ids: (S,) object of each segment
     voted: (S, M, D) voted keypoints, camera frame (D 3: mm; vector D 2: px), NaN where a keypoint was not found
-    gt: (S, M, 3) the GT-posed keypoints, camera mm
+    errors: (S, M) each voted keypoint's error (the scheme's `keypoint_errors`: mm; px for vector), NaN where none
     model_keypoints: {obj_id: (M, 3) mm} the voted keypoints in the model frame (the bank, then fixed columns)
     R, t: (S, 3, 3), (S, 3) mm GT poses
     K: (S, 3, 3) intrinsics
@@ -70,7 +70,7 @@ class BankVoted(NamedTuple):
     scheme: str
     obj_ids: np.ndarray
     voted: np.ndarray
-    gt: np.ndarray
+    errors: np.ndarray
     model_keypoints: dict[int, np.ndarray]
     R: np.ndarray
     t: np.ndarray
@@ -94,22 +94,25 @@ def vote_bank(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], source:
     """Vote every keypoint of the bank on every segment (keygnet.pose.pipeline.estimate_poses, the votes of `source`
     for `keypoints` {obj_id: (M, 3) mm}, which must be what the source votes for); fixed: columns every subset keeps."""
     from .pipeline import PipelineConfig, estimate_poses
+    from .schemes import get_scheme
 
-    cfg = config or PipelineConfig(scheme=source.scheme)
-    res = estimate_poses(segments, keypoints, source, cfg, model_points=model_points, progress=progress)
     M = len(next(iter(keypoints.values())))
     bad = [c for c in fixed if not 0 <= int(c) < M]
-    if bad:
+    if bad:  # before the voting, the costly part
         raise ConfigError(f"vote_bank: fixed columns {bad} outside the {M} keypoints")
+    cfg = config or PipelineConfig(scheme=source.scheme)
+    res = estimate_poses(segments, keypoints, source, cfg, model_points=model_points, progress=progress)
+    model_kp = {int(o): np.asarray(v, np.float64) for o, v in keypoints.items()}
     return BankVoted(cfg.scheme, segments.obj_ids.copy(), np.asarray(res.keypoints_voted, np.float64),
-                     np.asarray(res.keypoints_gt, np.float64), {int(o): np.asarray(v, np.float64) for o, v in keypoints.items()},
+                     np.asarray(res.kp_err_px if get_scheme(cfg.scheme).voted_dim == 2 else res.kp_err_mm,
+                                np.float64), model_kp,
                      np.asarray(segments.R_m2c, np.float64), np.asarray(segments.t_m2c, np.float64),
                      np.asarray(segments.K, np.float64), tuple(int(c) for c in fixed))
 
 
 class _ObjectData(NamedTuple):
     voted: np.ndarray  # (S, M, D)
-    gt: np.ndarray  # (S, M, 3)
+    errors: np.ndarray  # (S, M) mm (px for vector)
     model_kp: np.ndarray  # (M, 3)
     K: np.ndarray  # (S, 3, 3)
     R: np.ndarray  # (S, 3, 3) GT
@@ -124,7 +127,7 @@ def _object_data(bank: BankVoted, obj_id: int, model_points: np.ndarray, diamete
     from ..metrics.errors import ModelPoints
 
     sel = np.flatnonzero(bank.obj_ids == obj_id)
-    return _ObjectData(bank.voted[sel], bank.gt[sel], bank.model_keypoints[int(obj_id)], bank.K[sel], bank.R[sel],
+    return _ObjectData(bank.voted[sel], bank.errors[sel], bank.model_keypoints[int(obj_id)], bank.K[sel], bank.R[sel],
                        bank.t[sel], ModelPoints(np.asarray(model_points, np.float64)), bool(symmetric),
                        float(diameter))
 
@@ -170,12 +173,7 @@ def add_s_errors(d: _ObjectData, R: np.ndarray, t: np.ndarray, ok: np.ndarray) -
 def objective_value(scheme: str, d: _ObjectData, cols: np.ndarray, config: SelectConfig) -> float:
     """The objective of the subset `cols` on one object's segments (lower is better; see the module docstring)."""
     if config.objective == "kp_err":
-        v = d.voted[:, cols]
-        if v.shape[-1] == 3:
-            err = np.linalg.norm(v - d.gt[:, cols], axis=-1)
-        else:  # pixels: project the GT keypoints
-            p = np.einsum("sij,skj->ski", d.K, d.gt[:, cols])
-            err = np.linalg.norm(v - p[..., :2] / p[..., 2:3], axis=-1)
+        err = d.errors[:, cols]
         err = np.where(np.isfinite(err), err, np.nanmax(np.where(np.isfinite(err), err, 0.0)) * 10 + 1e3)
         return float(err.mean())
     e = add_s_errors(d, *_fit(scheme, d, cols))

@@ -51,5 +51,6 @@ register_scheme(RadialScheme())
 register_scheme(OffsetScheme())
 register_scheme(VectorScheme())
 
-__all__ = ["SCHEMES", "Displacements", "KeypointErrors", "OffsetScheme", "PoseFit", "RadialScheme", "Scheme", "SegmentFrame",
-           "VectorScheme", "VoteErrorParts", "get_scheme", "register_scheme", "scheme_names", "unregister_scheme"]
+__all__ = ["SCHEMES", "Displacements", "KeypointErrors", "OffsetScheme", "PoseFit", "RadialScheme", "Scheme",
+           "SegmentFrame", "VectorScheme", "VoteErrorParts", "get_scheme", "register_scheme", "scheme_names",
+           "unregister_scheme"]
