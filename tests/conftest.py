@@ -61,3 +61,13 @@ def synth_root(tmp_path_factory, lmo_root) -> Path:
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, lmo_root) -> Path:
+    """A finished `keygnet bench --preset tiny` folder (the tests of keygnet.bench share it)."""
+    from keygnet.cli import main as cli_main
+
+    out = tmp_path_factory.mktemp("bench") / "tiny"
+    assert cli_main(["bench", "--preset", "tiny", "--out", str(out), "--quiet"]) == 0
+    return out

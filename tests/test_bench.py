@@ -16,14 +16,6 @@ from keygnet.pose.schemes import get_scheme
 REQUIRED = ("scheme", "keypoints", "mode", "obj_id", "add_s", "add_s_auc", "ar", "kp_err_mm", "train_s")
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory, lmo_root):
-    out = tmp_path_factory.mktemp("bench") / "tiny"
-    rc = cli_main(["bench", "--preset", "tiny", "--out", str(out), "--quiet"])
-    assert rc == 0
-    return out
-
-
 @pytest.mark.slow
 def test_tiny_rows_tables_and_plots(tiny_run):
     out = tiny_run

@@ -236,6 +236,13 @@ def test_checkpoint_resume_reproduces_an_uninterrupted_run(tmp_path):
         train_regressor(seg, KEYPOINTS, cfg(epochs=3, lr=1e-2), out_dir=tmp_path / "b", progress=False, resume=True)
     fresh = train_regressor(seg, KEYPOINTS, c, out_dir=tmp_path / "b", progress=False)  # no resume: starts over
     assert [r["epoch"] for r in fresh.history["mimo"]] == [1, 2, 3]
+    # a resume on other segments, or for other keypoints, is refused: it would silently mix two trainings
+    train_regressor(seg, KEYPOINTS, c, out_dir=tmp_path / "c", progress=False, max_epochs_this_call=1)
+    with pytest.raises(ConfigError, match="other segments or keypoints"):
+        train_regressor(seg.subset(np.arange(7)), KEYPOINTS, c, out_dir=tmp_path / "c", progress=False, resume=True)
+    moved = {o: v + 1.0 for o, v in KEYPOINTS.items()}
+    with pytest.raises(ConfigError, match="other segments or keypoints"):
+        train_regressor(seg, moved, c, out_dir=tmp_path / "c", progress=False, resume=True)
 
 
 def replace_threads(c):

@@ -91,7 +91,8 @@ def _shared_readout(run: Path, ds, preset: BenchPreset) -> dict[int, np.ndarray]
 
 def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, progress: bool = True,
                   timings: dict[str, float] | None = None) -> dict[tuple[str, str], dict[int, np.ndarray]]:
-    """{(scheme, kind): {obj_id: (K, 3) mm}} for every scheme and kind the preset uses, cached in OUT/keypoints/."""
+    """{(scheme, kind): {obj_id: (K, 3) mm}} for every scheme and kind the preset uses but `selected`, cached in
+    OUT/keypoints/."""
     import time
 
     from ..keypoints.heuristics import make_bbox_set, make_fps_set
@@ -103,7 +104,9 @@ def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, p
     kdir.mkdir(parents=True, exist_ok=True)
     from .presets import SET_KINDS
 
-    kinds = sorted(set(preset.oracle_sets) | set(preset.net_sets), key=SET_KINDS.index)
+    # the selected set needs the validation split and a bank network: keygnet.bench.selected makes it
+    kinds = sorted((set(preset.oracle_sets) | set(preset.net_sets) | set(preset.confirm_sets)) - {"selected"},
+                   key=SET_KINDS.index)
     obj_ids = train.object_ids
     seed = preset.data.seed
     sets: dict[tuple[str, str], dict[int, np.ndarray]] = {}

@@ -14,8 +14,12 @@ from .data import DataConfig
 #: each says its anchor's keypoint count and heuristic, `Scheme.num_keypoints` / `Scheme.heuristic`)
 SCHEMES: tuple[str, ...] = tuple(REGISTRY)
 #: keypoint-set kinds: the anchor's heuristic, KeyGNet per object, KeyGNet's single shared set, KeyGNet with the
-#: tighter bound (`keygnet_tight` overrides, bound_radius 0.6), direct optimisation
-SET_KINDS: tuple[str, ...] = ("heuristic", "keygnet", "keygnet-shared", "keygnet-tight", "optimize")
+#: tighter bound (`keygnet_tight` overrides, bound_radius 0.6), direct optimisation, and the subset of a keypoint
+#: bank chosen by validation pose error (keygnet.bench.selected; it trains a bank network, so no preset scores it
+#: unless it names it)
+SET_KINDS: tuple[str, ...] = ("heuristic", "keygnet", "keygnet-shared", "keygnet-tight", "optimize", "selected")
+#: the kinds the oracle scores by default (every kind but the selected one)
+ORACLE_KINDS: tuple[str, ...] = SET_KINDS[:5]
 MODES: tuple[str, ...] = ("siso", "mimo")
 
 
@@ -26,7 +30,7 @@ class BenchPreset:
     name: str
     data: DataConfig
     schemes: tuple[str, ...] = SCHEMES
-    oracle_sets: tuple[str, ...] = SET_KINDS  # keypoint sets scored with oracle votes
+    oracle_sets: tuple[str, ...] = ORACLE_KINDS  # keypoint sets scored with oracle votes
     net_sets: tuple[str, ...] = ("heuristic", "keygnet")  # keypoint sets with trained vote networks
     # training seeds of the vote networks (initialisation, batch order, augmentation); the data, the keypoint sets and
     # the oracle keep the data seed (`data.seed`). Network units run once per training seed.
@@ -52,6 +56,12 @@ class BenchPreset:
     keygnet_tight: dict[str, Any] = field(default_factory=lambda: {"bound_radius": 0.6})
     # direct optimisation (keygnet.optimize.OptimizeConfig fields)
     optimize: dict[str, Any] = field(default_factory=dict)
+    # the `selected` set (keygnet.bench.selected): the bank (keygnet.keypoints.bank.BankConfig fields; its seed is
+    # the data seed) and the search (keygnet.pose.selection.SelectConfig fields; num_keypoints defaults to the
+    # scheme's count). One MIMO network per scheme with the preset's regressor, trained on the bank with the data
+    # seed, votes the bank on the validation segments; the subset per object is chosen there.
+    bank: dict[str, Any] = field(default_factory=dict)
+    select: dict[str, Any] = field(default_factory=dict)
     # vote regressor (keygnet.pose.regressor.RegressorConfig fields); `epochs` passes over each network's own data
     regressor: dict[str, Any] = field(default_factory=dict)
     # a refiner network per vote network (keygnet.pose.iterative): RegressorConfig overrides over `regressor` (frame
@@ -97,6 +107,18 @@ class BenchPreset:
                 raise ConfigError(f"BenchPreset.refiner_iterations_by_scheme: unknown scheme {scheme!r}; expected "
                                   f"some of {', '.join(REGISTRY)}")
             check_number("BenchPreset", f"refiner_iterations_by_scheme[{scheme}]", n, 1, integer=True)
+        from ..keypoints.bank import BankConfig
+        from ..pose.selection import SelectConfig
+
+        for name, cls, bad_keys in (("bank", BankConfig, ("seed",)), ("select", SelectConfig, ("seed",))):
+            given = getattr(self, name)
+            if not isinstance(given, dict) or any(k in given for k in bad_keys):
+                raise ConfigError(f"BenchPreset.{name}: a dict of {cls.__name__} fields other than seed (the data "
+                                  f"seed is used); got {given!r}")
+            try:
+                cls(**given)
+            except (TypeError, ConfigError) as e:
+                raise ConfigError(f"BenchPreset.{name}: {e}") from None
         for pair in self.confirm:
             if len(pair) != 2 or pair[1] not in MODES:
                 raise ConfigError(f"BenchPreset.confirm: (scheme, mode) pairs with mode in {MODES}; got {pair!r}")
@@ -111,6 +133,16 @@ class BenchPreset:
     def target_error_of(self, scheme: str) -> float:
         """The validation vote error whose training time is reported: the preset's, else the scheme's own."""
         return float(self.target_error.get(scheme, get_scheme(scheme).target_error))
+
+    def regressor_config(self, scheme: str, mode: str, k: int, scale: float, seed: int,
+                         overrides: dict[str, Any] | None = None):
+        """The RegressorConfig of one of the run's vote networks: the preset's regressor (+ overrides), its scheme,
+        mode, keypoint count (centre included), scale (mm) and training seed."""
+        from ..pose.regressor import RegressorConfig
+
+        return RegressorConfig(**{**self.regressor, **(overrides or {}), "scheme": scheme, "mode": mode,
+                                  "num_keypoints": int(k), "scale_mm": float(scale), "seed": int(seed),
+                                  "device": self.device})
 
     def with_overrides(self, **kw: Any) -> BenchPreset:
         """A copy with some fields replaced (schemes, device, seed via data)."""
@@ -181,9 +213,16 @@ PRESETS["verdict"] = replace(PRESETS["small"], name="verdict", seeds=(0, 1, 2),
                              confirm=(("offset", "mimo"), ("radial", "mimo")))
 
 
+# keypoints chosen for the pose (keygnet.bench.selected): the bank's selected subset against the heuristic and KeyGNet,
+# each with its own networks (no paired network), SISO and MIMO, three training seeds; the rest as in `small`
+PRESETS["select"] = replace(PRESETS["small"], name="select", net_sets=("heuristic", "keygnet", "selected"),
+                            oracle_sets=("heuristic", "keygnet", "selected"), paired=False, seeds=(0, 1, 2),
+                            confirm=())
+
+
 def get_preset(name: str, seed: int | None = None, schemes: tuple[str, ...] | None = None,
                device: str | None = None, train_seeds: tuple[int, ...] | None = None) -> BenchPreset:
-    """A named preset (tiny, small, verdict, paper) with the data seed (of the data, the keypoint sets and the
+    """A named preset (tiny, small, verdict, select, paper) with the data seed (of the data, the keypoint sets and the
     oracle), schemes, device and the networks' training seeds."""
     if name not in PRESETS:
         raise ConfigError(f"unknown benchmark preset {name!r}; expected one of {', '.join(PRESETS)}")

@@ -13,7 +13,7 @@ from ..pose.schemes import SCHEMES, get_scheme
 
 LMO_NAMES: dict[int, str] = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue",
                              12: "holepuncher"}
-KIND_ORDER = ("heuristic", "keygnet", "keygnet-shared", "keygnet-tight", "optimize")
+KIND_ORDER = ("heuristic", "keygnet", "keygnet-shared", "keygnet-tight", "optimize", "selected")
 MODE_ORDER = ("siso", "mimo", "oracle")
 #: obj_id of the pooled row over the objects scored with ADD, not ADI (keygnet.bench.stats.NOSYM)
 NOSYM = "all_nosym"

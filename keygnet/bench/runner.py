@@ -24,6 +24,7 @@ from ..segments import SegmentSet
 from .data import prepare_data
 from .keypoints import keypoint_sets, set_name
 from .presets import BenchPreset
+from .selected import selected_sets
 
 if TYPE_CHECKING:
     from ..bop.dataset import BopDataset
@@ -180,15 +181,6 @@ def _history_times(history: Mapping[str, list[dict]], target: float) -> dict[str
     return out
 
 
-def _regressor_config(preset: BenchPreset, scheme: str, mode: str, k: int, scale: float, seed: int,
-                      overrides: Mapping[str, Any] | None = None):
-    """The RegressorConfig of a network: the preset's regressor (+ overrides), its training seed."""
-    from ..pose.regressor import RegressorConfig
-
-    return RegressorConfig(**{**preset.regressor, **(overrides or {}), "scheme": scheme, "mode": mode,
-                              "num_keypoints": k, "scale_mm": scale, "seed": int(seed), "device": preset.device})
-
-
 @dataclass(frozen=True)
 class BenchUnit:
     """One evaluation: scheme, keypoint-set kind, mode (oracle / siso / mimo); for networks the design (paired: the
@@ -287,12 +279,12 @@ class _Networks:
         label = "paired" if u.design == "paired" else set_name(u.scheme, u.kind)
         run_dir = self.ndir / f"synth__{u.scheme}__{label}__{u.mode}__{u.design}__t{u.seed}"
         over = self.preset.confirm_regressor if u.design == "confirm" else None
-        cfg = _regressor_config(self.preset, u.scheme, u.mode, start, self.scale, u.seed, over)
+        cfg = self.preset.regressor_config(u.scheme, u.mode, start, self.scale, u.seed, over)
         reg, history, now = self._trained(run_dir, kps, cfg)
         net = _Network(reg, history, slices, run_dir, now)
         if self.preset.refiner is not None:
-            rcfg = _regressor_config(self.preset, u.scheme, u.mode, start, self.scale, u.seed,
-                                     {**(over or {}), **self.preset.refiner, "frame": "pose"})
+            rcfg = self.preset.regressor_config(u.scheme, u.mode, start, self.scale, u.seed,
+                                                {**(over or {}), **self.preset.refiner, "frame": "pose"})
             net.refiner, _, rnow = self._trained(run_dir.with_name(run_dir.name + "__refiner"), kps, rcfg)
             net.trained_now = net.trained_now or rnow
         self.cache = {key: net}  # one network in memory at a time: units of a network are consecutive
@@ -351,6 +343,19 @@ def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> li
     return out
 
 
+def _field_defaults() -> dict[str, Any]:
+    """BenchPreset's fields that have defaults, with them (JSON-able)."""
+    from dataclasses import MISSING, fields
+
+    out: dict[str, Any] = {}
+    for f in fields(BenchPreset):
+        if f.default is not MISSING:
+            out[f.name] = list(f.default) if isinstance(f.default, tuple) else f.default
+        elif f.default_factory is not MISSING:
+            out[f.name] = f.default_factory()
+    return out
+
+
 def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
     """Record the preset in OUT/preset.json; a resumed run must use the same settings (schemes may differ)."""
     path = out / "preset.json"
@@ -360,8 +365,12 @@ def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
             raise ConfigError(f"{out} already holds a benchmark run: resume it (the default) or choose another --out")
         old = read_json(path)
         runtime = ("schemes", "device", "num_threads")
+        mine = json.loads(json.dumps(mine))
+        # a field the recorded preset predates matches when it has its default (the run could not have used it)
+        defaults = json.loads(json.dumps(_field_defaults()))
+        old = {**{k: v for k, v in defaults.items() if k not in old and mine.get(k) == v}, **old}
         a = {k: v for k, v in old.items() if k not in runtime}
-        b = {k: v for k, v in json.loads(json.dumps(mine)).items() if k not in runtime}
+        b = {k: v for k, v in mine.items() if k not in runtime}
         if a != b:
             raise ConfigError(f"{path}: this run's preset differs from the one the directory was made with "
                               f"(preset {old.get('name')!r}, seed {old.get('data', {}).get('seed')}); use another --out")
@@ -403,6 +412,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     seed = preset.data.seed
     trn, val = data.train.split(preset.val_fraction, seed)
     scale = dataset_scale(ds.models_info, obj_ids)
+    sets.update(selected_sets(out, ds, trn, val, preset, obj_ids, scale, progress=progress, timings=timings))
     mp = tiebreak_model_points(ds, obj_ids, preset.model_points, seed)
     tds = ds if data.test_root is None else BopDataset(data.test_dataset_root)
     tests: list[tuple[str, Any, str, SegmentSet, Any]] = [("synth", tds, "test", data.test, mp)]

@@ -1,4 +1,4 @@
-"""`keygnet bench --preset tiny|small|paper --out DIR`: heuristic vs learned keypoints for keypoint-voting pose."""
+"""`keygnet bench --preset tiny|small|verdict|select|paper --out DIR`: heuristic vs learned keypoints for keypoint-voting pose."""
 
 from __future__ import annotations
 
@@ -8,18 +8,22 @@ from pathlib import Path
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the bench verb."""
+    from ..bench.presets import PRESETS
     from ..pose.schemes import scheme_names
 
     p = subparsers.add_parser(
         "bench", help="the downstream benchmark: heuristic vs KeyGNet keypoints, 3 voting schemes, SISO and MIMO",
         description="Generate a synthetic BOP dataset of the 8 real LM-O models, compute the keypoint sets "
-                    "(heuristic, KeyGNet, its shared set, direct optimisation; cached in DIR/keypoints/), train the "
+                    "(heuristic, KeyGNet, its shared set, direct optimisation, a bank's subset chosen by validation pose "
+                    "error; cached in DIR/keypoints/), train the "
                     "vote regressors (SISO and MIMO) and score oracle and network poses (ADD(S), ADD(S) AUC, BOP AR, "
                     "keypoint error, training time to a fixed validation error). Writes DIR/results.json, "
                     "DIR/results.md and plots. A killed run resumes from its finished units (the default).")
-    p.add_argument("--preset", default="small", choices=("tiny", "small", "verdict", "paper"),
+    p.add_argument("--preset", default="small", choices=tuple(PRESETS),
                    help="sizes and budgets: tiny (CI, < 3 min), small (this 2-core CPU, < 90 min), verdict (small "
-                        "with 3 training seeds and dedicated confirming networks, < 150 min), paper (a GPU)")
+                        "with 3 training seeds and dedicated confirming networks, < 150 min), select (the keypoints "
+                        "chosen from a bank by validation pose error against the heuristic and KeyGNet, each with "
+                        "its own networks, 3 seeds), paper (a GPU)")
     p.add_argument("--out", type=Path, required=True, help="output folder (resumed when it holds a run)")
     p.add_argument("--device", default=None, help="cpu | cuda | cuda:N | auto (default: the preset's)")
     p.add_argument("--seed", type=int, default=0,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any, NamedTuple
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -119,34 +120,40 @@ def _keypoints(args: argparse.Namespace, ds, scheme: str):
     return kpset, scheme_keypoints(kpset.keypoints, model_centres(ds.models_info), scheme, add)
 
 
-def oracle_config_of(args: argparse.Namespace):
-    """The oracle noise of the flags, or of --noise-model (which may not be mixed with the noise flags)."""
+class OracleNoise(NamedTuple):
+    """The oracle's noise from the flags: its config, and the file and scheme of the --noise-model it came from."""
+
+    config: Any  # keygnet.pose.oracle.OracleConfig
+    path: Any = None  # the --noise-model file, or None
+    measured_on: str | None = None  # the scheme whose votes the noise model was fitted to
+
+    def check_scheme(self, scheme: str) -> None:
+        """A noise model measured on one scheme's network used for another's oracle would change the experiment."""
+        from ..errors import ConfigError
+
+        if self.measured_on is not None and self.measured_on != scheme:
+            raise ConfigError(f"--noise-model {self.path} was measured on {self.measured_on!r} votes, not {scheme!r}")
+
+
+def oracle_config_of(args: argparse.Namespace) -> OracleNoise:
+    """The oracle noise of the flags, or of --noise-model (which may not be mixed with the noise flags); read once,
+    checked against the scheme later (`OracleNoise.check_scheme`)."""
     from ..errors import ConfigError
     from ..pose.error_model import NoiseModel
     from ..pose.oracle import OracleConfig
 
     path = getattr(args, "noise_model", None)
     if path is None:
-        return OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed, args.noise_shared)
+        return OracleNoise(OracleConfig(args.noise_mm, args.noise_per_100mm, args.outliers, args.seed,
+                                        args.noise_shared))
     flags = [f for f, v in (("--noise-mm", args.noise_mm), ("--noise-per-100mm", args.noise_per_100mm),
                             ("--noise-shared", args.noise_shared), ("--outliers", args.outliers)) if v]
     if flags:
         raise ConfigError(f"--noise-model {path} replaces the noise flags; drop {', '.join(flags)}")
     if not getattr(args, "oracle", False):
         raise ConfigError("--noise-model sets the oracle's noise: it needs --oracle")
-    return NoiseModel.load(path).oracle_config(args.seed)
-
-
-def check_noise_scheme(args: argparse.Namespace, scheme: str) -> None:
-    """A noise model measured on one scheme's network used for another's oracle would change the experiment."""
-    from ..errors import ConfigError
-    from ..pose.error_model import NoiseModel
-
-    path = getattr(args, "noise_model", None)
-    if path is not None:
-        m = NoiseModel.load(path)
-        if m.scheme != scheme:
-            raise ConfigError(f"--noise-model {path} was measured on {m.scheme!r} votes, not {scheme!r}")
+    model = NoiseModel.load(path)
+    return OracleNoise(model.oracle_config(args.seed), path, model.scheme)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -209,7 +216,7 @@ def run_estimate(args: argparse.Namespace) -> int:
     voting = VotingConfig(RadialConfig(resolution_mm=args.resolution_mm, seed=args.seed),  # flags first, then data
                           OffsetConfig(bandwidth_mm=args.bandwidth_mm, seed=args.seed),
                           VectorConfig(hypotheses=args.hypotheses, inlier_cos=args.inlier_cos, seed=args.seed))
-    oracle = oracle_config_of(args)
+    noise = oracle_config_of(args)
     seg = SegmentSet.load(args.segments)
     ds = _dataset(args, seg)
     if args.regressor is not None:
@@ -226,9 +233,9 @@ def run_estimate(args: argparse.Namespace) -> int:
         from ..keypoints.io import load_keypoints
 
         scheme = _scheme(args, load_keypoints(args.keypoints).vote_type if args.scheme is None else args.scheme)
-        check_noise_scheme(args, scheme)
+        noise.check_scheme(scheme)
         _, kps = _keypoints(args, ds, scheme)
-        source = OracleVotes(scheme, oracle)
+        source = OracleVotes(scheme, noise.config)
     missing = sorted(set(seg.object_ids) - set(kps))
     if missing:
         raise ConfigError(f"no keypoints for objects {missing} of the segments")

@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from .pose import add_oracle_noise_flags, check_noise_scheme, oracle_config_of
+from .pose import add_oracle_noise_flags, oracle_config_of
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -118,7 +118,7 @@ def _bank_inputs(args: argparse.Namespace) -> _BankInputs:
     from ..pose.vote_targets import model_centres, scheme_keypoints
     from ..segments import SegmentSet, dataset_root_of
 
-    oracle_cfg = oracle_config_of(args)
+    noise = oracle_config_of(args)
     seg = SegmentSet.load(args.segments)
     ds = BopDataset(dataset_root_of(seg, args.dataset, args.segments))
     bank = bank_from_keypoint_set(load_keypoints(args.keypoints, known_obj_ids=ds.obj_ids))
@@ -142,8 +142,8 @@ def _bank_inputs(args: argparse.Namespace) -> _BankInputs:
         if args.scheme is None:
             raise ConfigError("--oracle needs --scheme")
         scheme = args.scheme
-        check_noise_scheme(args, scheme)
-        source = OracleVotes(scheme, oracle_cfg)
+        noise.check_scheme(scheme)
+        source = OracleVotes(scheme, noise.config)
         kps = scheme_keypoints({o: bank.keypoints[o] for o in objs}, model_centres(ds.models_info), scheme)
         label = "oracle"
     return _BankInputs(seg, ds, bank, objs, source, scheme, {o: kps[o] for o in objs}, label)
@@ -192,7 +192,7 @@ def run_select(args: argparse.Namespace) -> int:
     from ..keypoints.io import KeypointSet, save_keypoints
     from ..pose.pipeline import PipelineConfig, tiebreak_model_points
     from ..pose.schemes import get_scheme
-    from ..pose.selection import SelectConfig, select_subsets, vote_bank
+    from ..pose.selection import SelectConfig, select_subsets, selection_params, vote_bank
     from ..validation import check_number
 
     check_writable(args.out)
@@ -214,14 +214,8 @@ def run_select(args: argparse.Namespace) -> int:
     sch = get_scheme(scheme)
     out = KeypointSet({o: bank.keypoints[o][chosen[o].indices] for o in objs}, "select", sch.vote_type, args.seed,
                       str(ds.root),
-                      {"bank": str(args.keypoints), "source": inp.label,
-                       "scheme": scheme, "objective": cfg.objective, "num_keypoints": cfg.num_keypoints,
-                       "beam": cfg.beam, "swap_passes": cfg.swap_passes, "init_pool": cfg.init_pool,
-                       "fixed_columns": K - M, "segments": str(args.segments),
-                       "indices": {str(o): chosen[o].indices.tolist() for o in objs},
-                       "families": {str(o): [bank.families[i] for i in chosen[o].indices] for o in objs},
-                       "value": {str(o): chosen[o].value for o in objs},
-                       "start_value": {str(o): chosen[o].start_value for o in objs}})
+                      {"bank": str(args.keypoints), "source": inp.label, "scheme": scheme, "fixed_columns": K - M,
+                       "segments": str(args.segments), **selection_params(bank.families, chosen, cfg)})
     save_keypoints(args.out, out)
     label = {"add_s": "ADD(S) recall", "add_s_auc": "ADD(S) AUC", "kp_err": "keypoint error"}[cfg.objective]
     print(f"| object | segments | {label} | start | chosen families |")

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..bop.models import ModelInfo
 from ..errors import ConfigError, DataError
-from ..fileio import read_json, write_json
+from ..fileio import atomic_path, read_json, write_json
 from ..validation import check_path_component
 from .heuristics import CORNER_SIGNS
 from .io import KeypointSet
@@ -132,8 +132,9 @@ def aabb_corners_mm(info: ModelInfo) -> np.ndarray:
 
 
 def _savetxt(path: Path, arr: np.ndarray) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(path, np.atleast_2d(arr), fmt="%.10g")
+    """Write a text matrix atomically (a killed export leaves no truncated file for a consumer to read)."""
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, np.atleast_2d(arr), fmt="%.10g")
     return path
 
 
@@ -182,8 +183,8 @@ def export_keypoints(kpset: KeypointSet, fmt: str, out: str | Path, names: dict[
                 raise ConfigError(f"RCVPose's row 0 is the centre: object {obj_id} has none in the keypoint file "
                                   "(give --dataset ROOT for the models_info box centre)")
             path = out / name / "Outside9.npy"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            np.save(path, np.vstack([center[None], kps]).astype(np.float64) / 1000.0)
+            with atomic_path(path) as tmp, open(tmp, "wb") as f:  # np.save on a path would append ".npy"
+                np.save(f, np.vstack([center[None], kps]).astype(np.float64) / 1000.0)
             written.append(path)
     manifest: dict[str, Any] = {
         "format": fmt, "source": source, "method": kpset.method, "vote_type": kpset.vote_type,

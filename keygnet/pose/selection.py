@@ -245,3 +245,16 @@ def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diam
                 break
         out[o] = Selection(np.asarray(sorted(best), np.int64), score(best), start_value, len(cache))
     return out
+
+
+def selection_params(families: Sequence[str], chosen: Mapping[int, Selection], config: SelectConfig
+                     ) -> dict[str, Any]:
+    """The record of a selection for a keypoint file's params: the search settings and, per object, the chosen bank
+    indices, their families, the objective's value and the best start's value."""
+    objs = sorted(int(o) for o in chosen)
+    return {"objective": config.objective, "num_keypoints": config.num_keypoints, "beam": config.beam,
+            "swap_passes": config.swap_passes, "init_pool": config.init_pool, "threshold": config.threshold,
+            "indices": {str(o): chosen[o].indices.tolist() for o in objs},
+            "families": {str(o): [families[i] for i in chosen[o].indices] for o in objs},
+            "value": {str(o): chosen[o].value for o in objs},
+            "start_value": {str(o): chosen[o].start_value for o in objs}}

@@ -96,10 +96,25 @@ def _evaluate(net: PointVoteNet, data: TrainingData, config: RegressorConfig,
     return losses / max(n, 1), errs / max(n, 1)
 
 
+def _data_id(train: SegmentSet, val: SegmentSet | None, keypoints: Mapping[int, np.ndarray],
+             obj_ids: Sequence[int]) -> str:
+    """The identity of one network's training data: its segments, validation segments and objects' keypoints."""
+    import hashlib
+
+    h = hashlib.sha1(train.fingerprint().encode())
+    h.update(b"val:" + (val.fingerprint().encode() if val is not None else b"-"))
+    for o in obj_ids:
+        h.update(f"kp{int(o)}:".encode() + np.ascontiguousarray(keypoints[int(o)], np.float64).tobytes())
+    return h.hexdigest()
+
+
 def _train_one(name: str, train: TrainingData, val: TrainingData | None, num_objects: int,
                config: RegressorConfig, ckpt: Path | None, resume: bool, progress: bool,
-               max_epochs_this_call: int | None = None) -> tuple[PointVoteNet, list[dict[str, float]]]:
-    """Train one network (with per-epoch checkpoints and resume); returns it and its history."""
+               max_epochs_this_call: int | None = None, data_id: str | None = None
+               ) -> tuple[PointVoteNet, list[dict[str, float]]]:
+    """Train one network (with per-epoch checkpoints and resume); returns it and its history. data_id: the identity
+    of its training data (segments, validation segments, keypoints), kept in the checkpoint; a resume on other data
+    is an error."""
     from tqdm import tqdm
 
     device = train.points.device
@@ -112,6 +127,9 @@ def _train_one(name: str, train: TrainingData, val: TrainingData | None, num_obj
     start_epoch, step, elapsed, cpu = 0, 0, 0.0, 0.0
     if ckpt is not None and resume and ckpt.is_file():
         st = load_training_checkpoint(ckpt, config, device)
+        if data_id is not None and st.get("data_id") not in (None, data_id):
+            raise ConfigError(f"checkpoint {ckpt} was trained on other segments or keypoints; use another output "
+                              "folder or do not resume")
         net.load_state_dict(st["state_dict"])
         opt.load_state_dict(st["optimizer"])
         start_epoch, step, elapsed, history = st["epoch"], st["step"], st["elapsed_s"], st["history"]
@@ -172,7 +190,8 @@ def _train_one(name: str, train: TrainingData, val: TrainingData | None, num_obj
         if ckpt is not None:
             save_training_checkpoint(ckpt, {"config": config.to_json(), "state_dict": net.state_dict(),
                                             "optimizer": opt.state_dict(), "epoch": epoch + 1, "step": step,
-                                            "elapsed_s": elapsed, "cpu_s": cpu, "history": history})
+                                            "elapsed_s": elapsed, "cpu_s": cpu, "history": history,
+                                            **({} if data_id is None else {"data_id": data_id})})
         bar.set_postfix(loss=f"{row['train_loss']:.4f}", **({"val": f"{row['val_err']:.2f}"} if "val_err" in row else {}))
     bar.close()
     net.eval()
@@ -216,7 +235,7 @@ def train_regressor(train: SegmentSet, keypoints: Mapping[int, np.ndarray], conf
             data_tr = prepare_data(tr, keypoints, ids, device, config)
             data_va = None if va is None or len(va) == 0 else prepare_data(va, keypoints, ids, device, config)
             net, hist = _train_one(name, data_tr, data_va, len(ids), config, _checkpoint_path(out, name), resume,
-                                   progress, max_epochs_this_call)
+                                   progress, max_epochs_this_call, _data_id(tr, va, keypoints, ids))
             nets[name] = net
             history[name] = hist
     finally:

@@ -1,0 +1,129 @@
+"""The benchmark's `selected` keypoint set per scheme: the subset of a keypoint bank chosen by validation pose error.
+
+Per scheme, once per run (before any unit, so that every (scheme, mode, seed) group sees the same set):
+
+1. the bank (keygnet.keypoints.bank, `BenchPreset.bank` over the default BankConfig, the data seed): FPS on the
+   surface, shells about the box centre, the box corners x1 and x2, and the anchor's centre where it votes for one;
+2. one MIMO vote network on the bank: the preset's regressor, the data seed as training seed, the run's training
+   split (DIR/nets/bank__<scheme>__mimo__t<seed>/, checkpointed and resumed like every network of the run);
+3. the bank voted once on the validation split (the first network, no refiner), and per object the
+   `num_keypoints`-subset chosen by keygnet.pose.selection (`BenchPreset.select`; objective add_s by default).
+
+The chosen set is written to DIR/keypoints/<scheme>_selected.json (params: the bank's families, the chosen indices,
+the objective's values, the bank network, the seconds of its training, of the voting and of the search) and is then a keypoint set like the others:
+the units retrain networks on it (paired or dedicated), scored on the test data it never saw. The bank network is
+not used for any unit's votes.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..fileio import read_json, write_json
+from ..keypoints.io import KeypointSet, load_keypoints, save_keypoints
+from ..segments import SegmentSet
+from .presets import BenchPreset
+
+#: the kind's name (keygnet.bench.presets.SET_KINDS)
+KIND = "selected"
+
+
+def uses_selected(preset: BenchPreset) -> bool:
+    """Whether the preset scores the selected set (oracle, networks or confirming networks)."""
+    return KIND in (*preset.oracle_sets, *preset.net_sets, *preset.confirm_sets)
+
+
+def bank_network_dir(out: Path, scheme: str, seed: int) -> Path:
+    """Where the bank network of a scheme trains: DIR/nets/bank__<scheme>__mimo__t<seed>."""
+    return Path(out) / "nets" / f"bank__{scheme}__mimo__t{seed}"
+
+
+def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, preset: BenchPreset, scheme: str,
+                     obj_ids: list[int], scale: float, progress: bool = True) -> KeypointSet:
+    """Train (or resume) the scheme's bank network on `trn`, vote the bank on `val` and choose each object's subset;
+    returns the chosen set as a KeypointSet (the anchor's centre not included; params record how it was chosen)."""
+    from ..keypoints.bank import BankConfig, build_bank
+    from ..pose.pipeline import PipelineConfig, tiebreak_model_points
+    from ..pose.regressor import VoteRegressor, train_regressor
+    from ..pose.schemes import get_scheme
+    from ..pose.selection import SelectConfig, select_subsets, selection_params, vote_bank
+    from ..pose.vote_targets import model_centres, scheme_keypoints
+
+    seed = preset.data.seed
+    sch = get_scheme(scheme)
+    bank_cfg = BankConfig(**{**preset.bank, "seed": seed})
+    sel_cfg = SelectConfig(**{"num_keypoints": sch.num_keypoints, **preset.select, "seed": seed})
+    objs = sorted(int(o) for o in val.object_ids)
+    missing = sorted(set(obj_ids) - set(objs))
+    if missing:  # an object without validation segments cannot be chosen for
+        raise ConfigError(f"the selected set of {scheme!r}: objects {missing} have no validation segments; use more "
+                          f"data or a larger val_fraction")
+    bank = build_bank(ds, obj_ids, bank_cfg)
+    M = len(bank.families)
+    kps = scheme_keypoints(bank.keypoints, model_centres(ds.models_info), scheme)
+    K = len(kps[obj_ids[0]])
+    run_dir = bank_network_dir(Path(out), scheme, seed)
+    if (run_dir / "regressor.pt").is_file() and (run_dir / "history.json").is_file():
+        reg = VoteRegressor.load(run_dir / "regressor.pt", device=preset.device)
+        history = read_json(run_dir / "history.json")
+    else:
+        cfg = preset.regressor_config(scheme, "mimo", K, scale, seed)
+        res = train_regressor(trn, kps, cfg, out_dir=run_dir, val=val, resume=True, progress=progress,
+                              obj_ids=obj_ids)
+        reg, history = res.regressor, res.history
+        write_json(run_dir / "history.json", history)
+    train_s = float(sum(h[-1]["elapsed_s"] for h in history.values() if h))
+    t1 = time.perf_counter()
+    mp = tiebreak_model_points(ds, obj_ids, preset.model_points, seed) if sch.uses_model_points else None
+    voted = vote_bank(val, kps, reg, PipelineConfig(scheme=scheme), mp, fixed=tuple(range(M, K)), progress=progress)
+    t2 = time.perf_counter()
+    info = ds.models_info
+    pts = tiebreak_model_points(ds, obj_ids, preset.model_points, seed)
+    chosen = select_subsets(voted, pts, {o: float(info[o].diameter) for o in objs},
+                            {o: bool(info[o].is_symmetric) for o in objs}, sel_cfg, obj_ids=objs, progress=progress)
+    t3 = time.perf_counter()
+    return KeypointSet({o: bank.keypoints[o][chosen[o].indices] for o in obj_ids}, KIND, sch.vote_type, seed,
+                       str(ds.root),
+                       {"scheme": scheme, "bank": bank_cfg.to_json(), "bank_size": M, "fixed_columns": K - M,
+                        "network": str(run_dir), "validation_segments": len(val),
+                        "bank_train_s": train_s, "vote_s": t2 - t1, "select_s": t3 - t2,
+                        **selection_params(bank.families, chosen, sel_cfg)})
+
+
+def selected_sets(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, preset: BenchPreset,
+                  obj_ids: list[int], scale: float, progress: bool = True,
+                  timings: dict[str, float] | None = None) -> dict[tuple[str, str], dict[int, np.ndarray]]:
+    """{(scheme, "selected"): {obj_id: (K, 3) mm}} for every scheme of the preset when it uses the selected set
+    (else {}); each cached in DIR/keypoints/<scheme>_selected.json and read back from there."""
+    if not uses_selected(preset):
+        return {}
+    kdir = Path(out) / "keypoints"
+    kdir.mkdir(parents=True, exist_ok=True)
+    sets: dict[tuple[str, str], dict[int, np.ndarray]] = {}
+    for scheme in preset.schemes:
+        path = kdir / f"{scheme}_{KIND}.json"
+        if not path.is_file():
+            t0 = time.perf_counter()
+            kp = select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress)
+            if timings is not None:
+                timings[f"{scheme}_{KIND}"] = time.perf_counter() - t0
+            save_keypoints(path, kp)
+        sets[(scheme, KIND)] = dict(load_keypoints(path, known_obj_ids=None).keypoints)
+    return sets
+
+
+def selection_costs(out: str | Path, schemes: Mapping[str, Any] | list[str]) -> dict[str, dict[str, float]]:
+    """{scheme: {bank_train_s, vote_s, select_s}} of the selected sets a run wrote: the seconds of the bank network's
+    training (its history, over resumes), of voting the bank on the validation split and of the search."""
+    out_d: dict[str, dict[str, float]] = {}
+    for scheme in schemes:
+        path = Path(out) / "keypoints" / f"{scheme}_{KIND}.json"
+        if path.is_file():
+            p = load_keypoints(path, known_obj_ids=None).params
+            out_d[scheme] = {k: float(p[k]) for k in ("bank_train_s", "vote_s", "select_s") if k in p}
+    return out_d

@@ -1,0 +1,123 @@
+"""keygnet.bench.selected: the bank network, the subset chosen on the validation split, the set's units, resume."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from keygnet.bench import get_preset, run_bench
+from keygnet.bench.data import prepare_data
+from keygnet.bench.selected import bank_network_dir, selection_costs, uses_selected
+from keygnet.errors import ConfigError
+
+
+def _preset():
+    return get_preset("tiny", schemes=("offset",)).with_overrides(
+        net_sets=("heuristic", "selected"), oracle_sets=("heuristic", "selected"), confirm=(), paired=False,
+        modes=("mimo",), seeds=(0,), real_lmo=False, icp=False, refiner=None, select={"beam": 2})
+
+
+@pytest.fixture(scope="module")
+def selected_run(tiny_run, tmp_path_factory):
+    """The tiny preset's data (copied from the tiny run: the same data settings) with the selected set."""
+    out = tmp_path_factory.mktemp("bench_selected") / "run"
+    out.mkdir()
+    for name in ("dataset", "dataset_test"):
+        shutil.copytree(tiny_run / name, out / name)
+    for p in tiny_run.glob("segments_*.npz"):
+        shutil.copy(p, out / p.name)
+    (out / "keypoints").mkdir()
+    shutil.copy(tiny_run / "keypoints" / "offset_fps.json", out / "keypoints" / "offset_fps.json")
+    res = run_bench(out, _preset(), progress=False)
+    return out, res
+
+
+@pytest.mark.slow
+def test_selected_set_is_the_library_selection_on_the_bank_networks_validation_votes(selected_run):
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.keypoints.bank import BankConfig, build_bank
+    from keygnet.keypoints.io import load_keypoints
+    from keygnet.pose.pipeline import PipelineConfig, tiebreak_model_points
+    from keygnet.pose.regressor import VoteRegressor
+    from keygnet.pose.selection import SelectConfig, select_subsets, vote_bank
+    from keygnet.pose.vote_targets import model_centres, scheme_keypoints
+
+    out, res = selected_run
+    preset = _preset()
+    assert any(n.startswith("bank__offset__mimo__t0") for n in (p.name for p in (out / "nets").iterdir()))
+    kp = load_keypoints(out / "keypoints" / "offset_selected.json")
+    data = prepare_data(out, preset.data, progress=False)
+    ds = BopDataset(data.root)
+    objs = sorted(int(o) for o in data.train.object_ids)
+    trn, val = data.train.split(preset.val_fraction, preset.data.seed)
+    # an independent recomputation: the bank rebuilt, the bank network's votes on the validation split, the search
+    bank = build_bank(ds, objs, BankConfig(seed=0))
+    for o in objs:
+        idx = kp.params["indices"][str(o)]
+        assert len(idx) == 8 and len(set(idx)) == 8
+        np.testing.assert_allclose(kp.keypoints[o], bank.keypoints[o][idx], atol=1e-6)
+        assert kp.params["families"][str(o)] == [bank.families[i] for i in idx]
+    reg = VoteRegressor.load(bank_network_dir(out, "offset", 0) / "regressor.pt")
+    kps = scheme_keypoints(bank.keypoints, model_centres(ds.models_info), "offset")
+    M = len(bank.families)
+    voted = vote_bank(val, kps, reg, PipelineConfig(scheme="offset"), fixed=(M,))
+    info = ds.models_info
+    again = select_subsets(voted, tiebreak_model_points(ds, objs, preset.model_points, 0),
+                           {o: float(info[o].diameter) for o in objs}, {o: bool(info[o].is_symmetric) for o in objs},
+                           SelectConfig(num_keypoints=8, beam=2, seed=0))
+    assert {str(o): again[o].indices.tolist() for o in objs} == kp.params["indices"]
+    # the set's own networks and rows: retrained on the chosen set (not the bank network), oracle and MIMO
+    assert (out / "nets" / "synth__offset__selected__mimo__dedicated__t0" / "regressor.pt").is_file()
+    rows = json.loads((out / "results.json").read_text())
+    got = {(r["keypoints"], r["mode"]) for r in rows if r["obj_id"] == "all" and r.get("test", "synth") == "synth"}
+    assert {("selected", "mimo"), ("selected", "oracle"), ("fps", "mimo")} <= got
+    con = json.loads((out / "contrasts.json").read_text())
+    assert any(c["a"] == "fps" and c["b"] == "selected" and c["mode"] == "mimo" for c in con)
+    costs = selection_costs(out, ["offset"])["offset"]
+    assert costs["bank_train_s"] > 0 and costs["vote_s"] > 0 and costs["select_s"] > 0
+
+
+@pytest.mark.slow
+def test_selected_set_resumes_without_retraining(selected_run):
+    out, _ = selected_run
+    path = out / "keypoints" / "offset_selected.json"
+    before = path.read_bytes(), path.stat().st_mtime_ns
+    res = run_bench(out, _preset(), progress=False)
+    assert res.computed == [] and res.trained == []
+    assert (path.read_bytes(), path.stat().st_mtime_ns) == before
+    # a killed selection (the set's file gone, the bank network finished) selects again without retraining, the same
+    ckpt = bank_network_dir(out, "offset", 0) / "regressor.pt"
+    t = ckpt.stat().st_mtime_ns
+    path.unlink()
+    run_bench(out, _preset(), progress=False)
+    assert ckpt.stat().st_mtime_ns == t
+    assert json.loads(path.read_text())["keypoints"] == json.loads(before[0])["keypoints"]
+
+
+def test_preset_fields_of_the_selection_are_checked():
+    assert not uses_selected(get_preset("small")) and uses_selected(get_preset("select"))
+    assert "selected" not in get_preset("small").oracle_sets
+    with pytest.raises(ConfigError, match="BenchPreset.select"):
+        get_preset("small").with_overrides(select={"objective": "nope"})
+    with pytest.raises(ConfigError, match="BenchPreset.select"):
+        get_preset("small").with_overrides(select={"seed": 3})
+    with pytest.raises(ConfigError, match="BenchPreset.bank"):
+        get_preset("small").with_overrides(bank={"per_shell": -1})
+    with pytest.raises(ConfigError, match="BenchPreset.bank"):
+        get_preset("small").with_overrides(bank={"nope": 1})
+
+
+def test_a_run_recorded_before_the_selection_fields_resumes_only_with_their_defaults(tmp_path):
+    from keygnet.bench.runner import _check_preset
+
+    preset = get_preset("tiny")
+    old = preset.to_json()
+    del old["bank"], old["select"]
+    (tmp_path / "preset.json").write_text(json.dumps(old))
+    _check_preset(tmp_path, preset, resume=True)  # the defaults: the run could not have used anything else
+    (tmp_path / "preset.json").write_text(json.dumps(old))
+    with pytest.raises(ConfigError, match="preset differs"):
+        _check_preset(tmp_path, preset.with_overrides(bank={"fps": 4}), resume=True)
