@@ -17,21 +17,33 @@ from keygnet.errors import ConfigError
 def _preset():
     return get_preset("tiny", schemes=("offset",)).with_overrides(
         net_sets=("heuristic", "selected"), oracle_sets=("heuristic", "selected"), confirm=(), paired=False,
-        modes=("mimo",), seeds=(0,), real_lmo=False, icp=False, refiner=None, select={"beam": 2})
+        modes=("mimo",), seeds=(0,), real_lmo=False, icp=False, refiner=None, select={"beam": 2}, num_threads=1)
+
+
+def _copy_data(src, out, sets=("offset_fps",)):
+    """The tiny run's data and some of its keypoint sets, into a new run folder (the same data settings)."""
+    out.mkdir(parents=True)
+    for name in ("dataset", "dataset_test"):
+        shutil.copytree(src / name, out / name)
+    for p in src.glob("segments_*.npz"):
+        shutil.copy(p, out / p.name)
+    (out / "keypoints").mkdir()
+    for name in sets:
+        shutil.copy(src / "keypoints" / f"{name}.json", out / "keypoints" / f"{name}.json")
 
 
 @pytest.fixture(scope="module")
 def selected_run(tiny_run, tmp_path_factory):
     """The tiny preset's data (copied from the tiny run: the same data settings) with the selected set."""
+    import torch
+
     out = tmp_path_factory.mktemp("bench_selected") / "run"
-    out.mkdir()
-    for name in ("dataset", "dataset_test"):
-        shutil.copytree(tiny_run / name, out / name)
-    for p in tiny_run.glob("segments_*.npz"):
-        shutil.copy(p, out / p.name)
-    (out / "keypoints").mkdir()
-    shutil.copy(tiny_run / "keypoints" / "offset_fps.json", out / "keypoints" / "offset_fps.json")
-    res = run_bench(out, _preset(), progress=False)
+    _copy_data(tiny_run, out)
+    threads = torch.get_num_threads()
+    try:
+        res = run_bench(out, _preset(), progress=False)
+    finally:
+        torch.set_num_threads(threads)  # the preset's one thread is the run's, not the test session's
     return out, res
 
 
@@ -95,6 +107,34 @@ def test_selected_set_resumes_without_retraining(selected_run):
     run_bench(out, _preset(), progress=False)
     assert ckpt.stat().st_mtime_ns == t
     assert json.loads(path.read_text())["keypoints"] == json.loads(before[0])["keypoints"]
+
+
+@pytest.mark.slow
+def test_schemes_select_in_parallel_processes_as_in_one(selected_run, tiny_run, tmp_path):
+    """workers 2: each scheme's selection in its own spawned process; offset's, from the same bank network, is the
+    one the sequential run chose."""
+    from keygnet.bench.selected import selected_sets
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.pose.regressor import dataset_scale
+
+    out, _ = selected_run
+    par = tmp_path / "par"
+    _copy_data(tiny_run, par, ("offset_fps", "vector_fps"))
+    shutil.copytree(bank_network_dir(out, "offset", 0), bank_network_dir(par, "offset", 0))
+    preset = _preset().with_overrides(schemes=("offset", "vector"))
+    data = prepare_data(par, preset.data, progress=False)
+    ds = BopDataset(data.root)
+    objs = sorted(int(o) for o in data.train.object_ids)
+    trn, val = data.train.split(preset.val_fraction, preset.data.seed)
+    timings = {}
+    sets = selected_sets(par, ds, trn, val, preset, objs, dataset_scale(ds.models_info, objs), progress=False,
+                         timings=timings, workers=2)
+    assert set(sets) == {("offset", "selected"), ("vector", "selected")} and set(timings) == {
+        "offset_selected", "vector_selected"}
+    a = json.loads((out / "keypoints" / "offset_selected.json").read_text())
+    b = json.loads((par / "keypoints" / "offset_selected.json").read_text())
+    assert a["params"]["indices"] == b["params"]["indices"]
+    assert (bank_network_dir(par, "vector", 0) / "regressor.pt").is_file()
 
 
 def test_preset_fields_of_the_selection_are_checked():

@@ -412,7 +412,8 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     seed = preset.data.seed
     trn, val = data.train.split(preset.val_fraction, seed)
     scale = dataset_scale(ds.models_info, obj_ids)
-    sets.update(selected_sets(out, ds, trn, val, preset, obj_ids, scale, progress=progress, timings=timings))
+    sets.update(selected_sets(out, ds, trn, val, preset, obj_ids, scale, progress=progress, timings=timings,
+                              workers=workers if group is None else 1))
     mp = tiebreak_model_points(ds, obj_ids, preset.model_points, seed)
     tds = ds if data.test_root is None else BopDataset(data.test_dataset_root)
     tests: list[tuple[str, Any, str, SegmentSet, Any]] = [("synth", tds, "test", data.test, mp)]

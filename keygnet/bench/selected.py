@@ -97,24 +97,60 @@ def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet,
 
 def selected_sets(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, preset: BenchPreset,
                   obj_ids: list[int], scale: float, progress: bool = True,
-                  timings: dict[str, float] | None = None) -> dict[tuple[str, str], dict[int, np.ndarray]]:
+                  timings: dict[str, float] | None = None, workers: int = 1
+                  ) -> dict[tuple[str, str], dict[int, np.ndarray]]:
     """{(scheme, "selected"): {obj_id: (K, 3) mm}} for every scheme of the preset when it uses the selected set
-    (else {}); each cached in DIR/keypoints/<scheme>_selected.json and read back from there."""
+    (else {}); each cached in DIR/keypoints/<scheme>_selected.json and read back from there. workers > 1: the
+    schemes still to select run in that many spawned processes (keygnet.bench.parallel's thread share each)."""
     if not uses_selected(preset):
         return {}
     kdir = Path(out) / "keypoints"
     kdir.mkdir(parents=True, exist_ok=True)
-    sets: dict[tuple[str, str], dict[int, np.ndarray]] = {}
-    for scheme in preset.schemes:
-        path = kdir / f"{scheme}_{KIND}.json"
-        if not path.is_file():
-            t0 = time.perf_counter()
-            kp = select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress)
-            if timings is not None:
-                timings[f"{scheme}_{KIND}"] = time.perf_counter() - t0
-            save_keypoints(path, kp)
-        sets[(scheme, KIND)] = dict(load_keypoints(path, known_obj_ids=None).keypoints)
-    return sets
+    todo = [s for s in preset.schemes if not (kdir / f"{s}_{KIND}.json").is_file()]
+    if workers > 1 and len(todo) > 1:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        from ..procs import die_with_parent
+        from .parallel import worker_threads
+
+        threads = worker_threads(preset, workers)
+        with cf.ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=mp.get_context("spawn"),
+                                    initializer=die_with_parent) as pool:
+            done = {s: pool.submit(_select_task, str(out), preset, s, threads) for s in todo}
+            for s, f in done.items():
+                seconds = f.result()  # raises the first failing scheme's error
+                if timings is not None:
+                    timings[f"{s}_{KIND}"] = seconds
+        todo = []
+    for scheme in todo:
+        t0 = time.perf_counter()
+        save_keypoints(kdir / f"{scheme}_{KIND}.json",
+                       select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress))
+        if timings is not None:
+            timings[f"{scheme}_{KIND}"] = time.perf_counter() - t0
+    return {(s, KIND): dict(load_keypoints(kdir / f"{s}_{KIND}.json", known_obj_ids=None).keypoints)
+            for s in preset.schemes}
+
+
+def _select_task(out: str, preset: BenchPreset, scheme: str, threads: int) -> float:
+    """A worker's task: one scheme's selected set from the run's data on disk, written to DIR/keypoints/; its
+    seconds."""
+    from .. import jit
+    from ..bop.dataset import BopDataset
+    from ..pose.regressor import dataset_scale
+    from .data import prepare_data
+
+    jit.set_threads(threads)
+    t0 = time.perf_counter()
+    data = prepare_data(Path(out), preset.data, progress=False)
+    ds = BopDataset(data.root)
+    obj_ids = sorted(int(o) for o in data.train.object_ids)
+    trn, val = data.train.split(preset.val_fraction, preset.data.seed)
+    kp = select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, dataset_scale(ds.models_info, obj_ids),
+                          progress=False)
+    save_keypoints(Path(out) / "keypoints" / f"{scheme}_{KIND}.json", kp)
+    return time.perf_counter() - t0
 
 
 def selection_costs(out: str | Path, schemes: Mapping[str, Any] | list[str]) -> dict[str, dict[str, float]]:
