@@ -37,20 +37,14 @@ sys.path.insert(0, str(REPO))
 from experiments.common import DEFAULT_OUT  # noqa: E402
 
 
-def _outcomes(bv, cols: np.ndarray, fixed: np.ndarray, pts, info, objs) -> np.ndarray:
-    """Per test segment (in order): ADD(S) < 0.1 d of the pose fitted to the voted keypoints of `cols` (+ fixed),
-    per object columns given as {obj: cols}."""
-    from keygnet.pose.selection import _fit, _object_data, add_s_errors
+def _outcomes(bv, cols, pts, info, objs) -> np.ndarray:
+    """Per test segment (in order): ADD(S) < 0.1 d of the pose fitted to the voted keypoints of `cols` {obj: cols}
+    (+ the fixed columns)."""
+    from keygnet.pose.selection import subset_errors
 
-    ok = np.zeros(len(bv.obj_ids), bool)
-    for o in objs:
-        m = np.flatnonzero(bv.obj_ids == o)
-        if not len(m):
-            continue
-        d = _object_data(bv, o, pts[o], float(info[o].diameter), bool(info[o].is_symmetric))
-        c = np.concatenate([np.asarray(cols[o], np.int64), fixed])
-        ok[m] = add_s_errors(d, *_fit(bv.scheme, d, c)) < 0.1
-    return ok
+    e = subset_errors(bv, {o: cols[o] for o in objs}, pts, {o: float(info[o].diameter) for o in objs},
+                      {o: bool(info[o].is_symmetric) for o in objs})
+    return np.nan_to_num(e, nan=np.inf) < 0.1
 
 
 def main() -> int:
@@ -154,11 +148,11 @@ def main() -> int:
     bv_test = vote_bank(test, kps, reg, pcfg, tmp, fixed=tuple(fixed), progress=True)
     tpts = tiebreak_model_points(tds, objs, 1000, args.seed)
     tinfo = tds.models_info
-    net_ok = {name: _outcomes(bv_test, c, fixed, tpts, tinfo, objs) for name, c in cols.items()}
+    net_ok = {name: _outcomes(bv_test, c, tpts, tinfo, objs) for name, c in cols.items()}
     # the oracle with the fitted noise, on the same test segments and sets
     oracle = OracleVotes(args.scheme, model.oracle_config(args.seed))
     bv_or = vote_bank(test, kps, oracle, pcfg, tmp, fixed=tuple(fixed), progress=True)
-    or_ok = {name: _outcomes(bv_or, c, fixed, tpts, tinfo, objs) for name, c in cols.items()}
+    or_ok = {name: _outcomes(bv_or, c, tpts, tinfo, objs) for name, c in cols.items()}
     heur = f"set:{set_name(args.scheme, 'heuristic')}"
     rows = []
     for name in cols:

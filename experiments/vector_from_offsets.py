@@ -63,7 +63,7 @@ def main() -> int:
     from keygnet.keypoints.io import load_keypoints
     from keygnet.pose.pipeline import PipelineConfig, estimate_poses, tiebreak_model_points
     from keygnet.pose.regressor import VoteRegressor
-    from keygnet.pose.selection import BankVoted, _fit, _object_data, add_s_errors
+    from keygnet.metrics.errors import ModelPoints, add, adi
     from keygnet.pose.vote_targets import model_centres, scheme_keypoints
 
     preset = PRESETS["small"]
@@ -90,16 +90,14 @@ def main() -> int:
                                   _Directions(off_net, cols)),
                                  ("offset network -> offset voting", "offset", _Columns(off_net, cols))):
         res = estimate_poses(test, kps, source, PipelineConfig(scheme=scheme), progress=True)
-        bv = BankVoted(scheme, test.obj_ids, np.asarray(res.keypoints_voted, float),
-                       np.asarray(res.kp_err_px if scheme == "vector" else res.kp_err_mm, float),
-                       {o: kps[o] for o in objs}, test.R_m2c, test.t_m2c,
-                       test.K, ())
         ok = np.zeros(len(test), bool)
-        for o in objs:
+        for o in objs:  # ADD (ADI for the symmetric objects) < 0.1 d of each segment's pose
             m = np.flatnonzero(test.obj_ids == o)
-            d = _object_data(bv, o, pts[o], float(info[o].diameter), bool(info[o].is_symmetric))
-            R, t, found = res.R[m], res.t[m], res.ok[m]
-            ok[m] = add_s_errors(d, R, t, found) < 0.1
+            found = res.ok[m] & np.all(np.isfinite(res.R[m]), axis=(1, 2)) & np.all(np.isfinite(res.t[m]), axis=1)
+            R = np.where(found[:, None, None], res.R[m], np.eye(3))
+            t = np.where(found[:, None], res.t[m], 0.0)
+            e = (adi if info[o].is_symmetric else add)(R, t, test.R_m2c[m], test.t_m2c[m], ModelPoints(pts[o]))
+            ok[m] = found & (e < 0.1 * float(info[o].diameter))
         ci = bootstrap_ci(ok)
         px = np.nanmean(res.kp_err_px) if scheme == "vector" else float("nan")
         rows.append((name, ci, float(np.nanmean(res.kp_err_mm)), px))

@@ -17,7 +17,7 @@ from keygnet.pose.oracle import OracleConfig, OracleVotes
 from keygnet.pose.pipeline import PipelineConfig
 from keygnet.pose.schemes import get_scheme
 from keygnet.pose.selection import (SelectConfig, _fit, _object_data, add_s_errors, objective_value,
-                                    select_subsets, vote_bank)
+                                    select_subsets, subset_errors, vote_bank)
 from keygnet.pose.vote_targets import gt_keypoints_camera, model_centres, scheme_keypoints
 
 
@@ -71,6 +71,21 @@ def test_batched_fit_and_add_match_the_pipeline_and_metrics(lmo_bank):
         e = add_s_errors(d, R, t, ok)
         ref = (adi if sym else add)(R, t, d.R, d.t, pts[o]) / ds.models_info[o].diameter
         np.testing.assert_allclose(e, ref, rtol=1e-9)
+
+
+def test_subset_errors_are_each_objects_fit_with_the_fixed_columns(lmo_bank):
+    ds, seg, bank, pts = lmo_bank
+    bv = _voted(lmo_bank)
+    objs = [int(o) for o in seg.object_ids]
+    info = ds.models_info
+    cols = {objs[0]: [0, 2, 5], objs[1]: [1, 3, 4, 6]}
+    e = subset_errors(bv, cols, pts, {o: info[o].diameter for o in objs}, {objs[1]: True})
+    for o, c in cols.items():
+        m = seg.obj_ids == o
+        d = _object_data(bv, o, pts[o], info[o].diameter, o == objs[1])
+        ref = add_s_errors(d, *_fit("offset", d, np.array([*c, len(bank.families)])))
+        np.testing.assert_array_equal(e[m], ref)
+    assert np.all(np.isnan(e[seg.obj_ids == objs[2]]))
 
 
 @pytest.mark.parametrize("objective", ["add_s", "add_s_auc", "kp_err"])

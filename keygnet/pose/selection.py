@@ -170,6 +170,23 @@ def add_s_errors(d: _ObjectData, R: np.ndarray, t: np.ndarray, ok: np.ndarray) -
     return np.where(ok & np.isfinite(e), e, np.inf)
 
 
+def subset_errors(bank: BankVoted, columns: Mapping[int, Sequence[int]], model_points: Mapping[int, np.ndarray],
+                  diameters: Mapping[int, float], symmetric: Mapping[int, bool]) -> np.ndarray:
+    """(S,) per segment of the bank, the ADD(S) error (diameters; inf where no pose) of the pose fitted to the voted
+    keypoints of its object's `columns` {obj_id: candidate indices} plus the fixed columns; NaN for segments of
+    objects not in `columns`."""
+    out = np.full(len(bank.obj_ids), np.nan)
+    fixed = np.asarray(bank.fixed, np.int64)
+    for o, cols in columns.items():
+        m = np.flatnonzero(bank.obj_ids == int(o))
+        if not len(m):
+            continue
+        d = _object_data(bank, int(o), model_points[int(o)], float(diameters[int(o)]),
+                         bool(symmetric.get(int(o), False)))
+        out[m] = add_s_errors(d, *_fit(bank.scheme, d, np.concatenate([np.asarray(cols, np.int64), fixed])))
+    return out
+
+
 def objective_value(scheme: str, d: _ObjectData, cols: np.ndarray, config: SelectConfig) -> float:
     """The objective of the subset `cols` on one object's segments (lower is better; see the module docstring)."""
     if config.objective == "kp_err":
