@@ -285,3 +285,22 @@ def test_bench_data_degrades_the_test_split_only(tmp_path):
     assert test["sensor"] == json.loads(json.dumps(SensorConfig().__dict__)) and test["distractors"] == 1
     assert test["depth_noise"] == 0.0
     assert len(data.train) and len(data.test)
+
+
+def test_bench_data_can_degrade_the_training_split_too(tmp_path):
+    from keygnet.bench import DataConfig, get_preset, prepare_data
+
+    assert "train_sensor" not in get_preset("small").to_json()["data"]  # older preset.json records still match
+    with pytest.raises(ConfigError, match="DataConfig.train_sensor"):
+        DataConfig(train_sensor="yes")
+    with pytest.raises(ConfigError, match="DataConfig.train_distractors"):
+        DataConfig(train_distractors=51)
+    cfg = DataConfig(scenes=1, images=1, objects=("1", "5"), points=32, min_visible=50, min_objects=2,
+                     max_objects=2, train_sensor=SensorConfig(edge_px=1), train_distractors=1)
+    data = prepare_data(tmp_path / "b", cfg, progress=False)
+    train = json.loads((data.root / "synth_config.json").read_text())
+    test = json.loads((data.test_dataset_root / "synth_config.json").read_text())
+    assert data.test_dataset_root != data.root
+    assert train["sensor"] == json.loads(json.dumps(SensorConfig(edge_px=1).__dict__)) and train["distractors"] == 1
+    assert "sensor" not in test and "distractors" not in test
+    assert len(data.train) and len(data.test)

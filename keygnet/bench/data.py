@@ -30,13 +30,19 @@ class DataConfig:
     # keygnet.bop.sensor.SensorConfig, or a SensorConfig) and distractor shapes per image; training stays clean
     test_sensor: bool | SensorConfig = False
     test_distractors: int = 0
+    # the same for the training split (every preset keeps it exact; experiments/train_noise.py measures the other)
+    train_sensor: bool | SensorConfig = False
+    train_distractors: int = 0
 
     def __post_init__(self) -> None:
         from ..validation import check_number
 
-        if not isinstance(self.test_sensor, (bool, SensorConfig)):
-            raise ConfigError(f"DataConfig.test_sensor = {self.test_sensor!r}: must be True, False or a SensorConfig")
+        for name in ("test_sensor", "train_sensor"):
+            v = getattr(self, name)
+            if not isinstance(v, (bool, SensorConfig)):
+                raise ConfigError(f"DataConfig.{name} = {v!r}: must be True, False or a SensorConfig")
         check_number("DataConfig", "test_distractors", self.test_distractors, 0, 50, integer=True)
+        check_number("DataConfig", "train_distractors", self.train_distractors, 0, 50, integer=True)
 
     @property
     def test_sensor_config(self) -> SensorConfig | None:
@@ -45,13 +51,22 @@ class DataConfig:
             return self.test_sensor
         return SensorConfig() if self.test_sensor else None
 
+    @property
+    def train_sensor_config(self) -> SensorConfig | None:
+        """The training split's sensor model (None: exact depth)."""
+        if isinstance(self.train_sensor, SensorConfig):
+            return self.train_sensor
+        return SensorConfig() if self.train_sensor else None
+
     def to_json(self) -> dict:
-        """JSON-able fields; the test-split sensor and distractors only when set (older records still match)."""
+        """JSON-able fields; the sensors and distractors only when set (older records still match)."""
         d = asdict(self)
-        if self.test_sensor is False:
-            d.pop("test_sensor")
-        if self.test_distractors == 0:
-            d.pop("test_distractors")
+        for name in ("test_sensor", "train_sensor"):
+            if getattr(self, name) is False:
+                d.pop(name)
+        for name in ("test_distractors", "train_distractors"):
+            if getattr(self, name) == 0:
+                d.pop(name)
         return d
 
 
@@ -82,13 +97,16 @@ def prepare_data(out: str | Path, config: DataConfig, workers: int = 1, progress
     common = dict(seed=config.seed, objects=config.objects, min_objects=config.min_objects,
                   max_objects=config.max_objects, depth_noise=config.depth_noise)
     separate = (config.test_scenes is not None or config.test_images is not None or bool(config.test_sensor)
-                or config.test_distractors > 0)
+                or config.test_distractors > 0 or bool(config.train_sensor) or config.train_distractors > 0)
     if separate:
         test_root = out / "dataset_test"
         sensor = config.test_sensor_config
         test_common = {**common, "depth_noise": 0.0} if sensor is not None else common  # the sensor's own noise
+        tsensor = config.train_sensor_config
+        train_common = {**common, "depth_noise": 0.0} if tsensor is not None else common
         generate_dataset(root, SynthConfig(scenes=config.scenes, images=config.images, splits=("train_pbr",),
-                                           **common), workers=workers, progress=progress)
+                                           sensor=tsensor, distractors=config.train_distractors, **train_common),
+                         workers=workers, progress=progress)
         generate_dataset(test_root, SynthConfig(scenes=config.test_scenes or config.scenes,
                                                 images=config.test_images or config.images, splits=("test",),
                                                 sensor=sensor, distractors=config.test_distractors,
