@@ -90,6 +90,15 @@ def test_selected_set_is_the_library_selection_on_the_bank_networks_validation_v
     assert any(c["a"] == "fps" and c["b"] == "selected" and c["mode"] == "mimo" for c in con)
     costs = selection_costs(out, ["offset"])["offset"]
     assert costs["bank_train_s"] > 0 and costs["vote_s"] > 0 and costs["select_s"] > 0
+    # what each set cost: the selection's parts, every set's networks and units, the selection's share of each
+    table = {r["keypoints"]: r for r in json.loads((out / "selection_cost.json").read_text())}
+    assert set(table) == {"fps", "selected"} and "selected" in (out / "selection_cost.md").read_text()
+    assert table["selected"]["keypoints_s"] == pytest.approx(sum(costs.values()))
+    hist = json.loads((out / "nets" / "synth__offset__selected__mimo__dedicated__t0" / "history.json").read_text())
+    assert table["selected"]["train_s"] == pytest.approx(sum(h[-1]["elapsed_s"] for h in hist.values()))
+    for r in table.values():
+        assert r["eval_s"] > 0 and r["total_s"] == pytest.approx(r["keypoints_s"] + r["train_s"] + r["eval_s"])
+    assert table["selected"]["share_of"]["fps"] == pytest.approx(sum(costs.values()) / table["fps"]["total_s"])
 
 
 @pytest.mark.slow

@@ -24,7 +24,7 @@ from ..segments import SegmentSet
 from .data import prepare_data
 from .keypoints import keypoint_sets, set_name
 from .presets import BenchPreset
-from .selected import selected_sets
+from .selected import selected_sets, uses_selected, write_cost_table
 
 if TYPE_CHECKING:
     from ..bop.dataset import BopDataset
@@ -553,6 +553,8 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     con = bench_contrasts(records, preset)
     result.paths["contrasts.json"] = write_contrasts(out, con)
     result.paths.update(write_report(out, rows, preset, units_dir=udir, contrasts=con))
+    if uses_selected(preset) and not preset.paired:
+        result.paths.update(write_cost_table(out, preset))
     log = out / "runs.jsonl"
     with open(log, "a") as f:
         f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "computed": computed, "trained": trained,

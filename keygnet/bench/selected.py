@@ -163,3 +163,75 @@ def selection_costs(out: str | Path, schemes: Mapping[str, Any] | list[str]) -> 
             p = load_keypoints(path, known_obj_ids=None).params
             out_d[scheme] = {k: float(p[k]) for k in ("bank_train_s", "vote_s", "select_s") if k in p}
     return out_d
+
+
+def _keygnet_seconds(run: Path) -> float:
+    """The training seconds of a KeyGNet run folder (the `seconds` column of its log.csv), 0 when absent."""
+    import csv
+
+    log = run / "log.csv"
+    if not log.is_file():
+        return 0.0
+    with open(log, newline="") as f:
+        return float(sum(float(r.get("seconds") or 0.0) for r in csv.DictReader(f)))
+
+
+def cost_table(out: str | Path, preset: BenchPreset) -> list[dict[str, Any]]:
+    """What each set of a run without a paired network cost, per scheme: {scheme, keypoints (the set's name),
+    keypoints_s (making the set: KeyGNet's training, or the bank network + voting + search for the selected one),
+    train_s (its networks and refiners, every mode and seed), eval_s (voting, fitting, ICP and scoring of its units),
+    total_s}, and for the selected set `share_of` {set: its keypoints_s / that set's total_s}: what the bank and the
+    selection add, against the bench time of each set it could replace."""
+    from .keypoints import set_name
+
+    out = Path(out)
+    rows: list[dict[str, Any]] = []
+    costs = selection_costs(out, list(preset.schemes))
+    for scheme in preset.schemes:
+        srows = []
+        for kind in preset.net_sets:
+            name = set_name(scheme, kind)
+            if kind == KIND:
+                keypoints_s = float(sum(costs.get(scheme, {}).values()))
+            elif kind in ("keygnet", "keygnet-tight"):
+                keypoints_s = _keygnet_seconds(out / "keygnet" / (f"{scheme}-tight" if kind == "keygnet-tight"
+                                                                  else scheme))
+            else:
+                keypoints_s = 0.0
+            train_s = 0.0
+            for hist in (out / "nets").glob(f"synth__{scheme}__{name}__*/history.json"):
+                train_s += float(sum(h[-1]["elapsed_s"] for h in read_json(hist).values() if h))
+            eval_s = 0.0
+            for unit in (out / "units").glob(f"*__{scheme}__{name}__*.json"):
+                if unit.name.endswith("__icp.json") or "__oracle" in unit.name:
+                    continue
+                icp = unit.with_name(unit.stem + "__icp.json")
+                rec = read_json(icp if icp.is_file() else unit)  # the ICP unit's time includes its base's
+                eval_s += float(rec["rows"][0].get("eval_s") or 0.0)
+            srows.append({"scheme": scheme, "keypoints": name, "keypoints_s": keypoints_s, "train_s": train_s,
+                          "eval_s": eval_s, "total_s": keypoints_s + train_s + eval_s})
+        sel = [r for r in srows if r["keypoints"] == KIND]
+        for r in sel:
+            r["share_of"] = {o["keypoints"]: r["keypoints_s"] / o["total_s"] for o in srows
+                             if o is not r and o["total_s"] > 0}
+        rows += srows
+    return rows
+
+
+def write_cost_table(out: str | Path, preset: BenchPreset) -> dict[str, Path]:
+    """DIR/selection_cost.json and .md: `cost_table` as JSON and as a markdown table."""
+    out = Path(out)
+    rows = cost_table(out, preset)
+    lines = ["# What each keypoint set cost (seconds)", "",
+             "keypoints: making the set (KeyGNet's training; for `selected` the bank network, the voting of the "
+             "bank on the validation split and the search); networks: its vote networks and refiners, every mode "
+             "and seed; units: voting, fitting, ICP and scoring.", "",
+             "| scheme | set | keypoints | networks | units | total | selection / set's total |",
+             "|---|---|---:|---:|---:|---:|---|"]
+    for r in rows:
+        share = ", ".join(f"{k} {100 * v:.0f} %" for k, v in r.get("share_of", {}).items()) or ""
+        lines.append(f"| {r['scheme']} | {r['keypoints']} | {r['keypoints_s']:.0f} | {r['train_s']:.0f} | "
+                     f"{r['eval_s']:.0f} | {r['total_s']:.0f} | {share} |")
+    md = out / "selection_cost.md"
+    md.write_text("\n".join(lines) + "\n")
+    return {"selection_cost.json": write_json(out / "selection_cost.json", rows), "selection_cost.md": md}
