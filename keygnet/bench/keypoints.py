@@ -105,8 +105,8 @@ def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, p
     from .presets import SET_KINDS
 
     # the selected set needs the validation split and a bank network: keygnet.bench.selected makes it
-    kinds = sorted((set(preset.oracle_sets) | set(preset.net_sets) | set(preset.confirm_sets)) - {"selected"},
-                   key=SET_KINDS.index)
+    confirm = set(preset.confirm_sets) if preset.confirm else set()
+    kinds = sorted((set(preset.oracle_sets) | set(preset.net_sets) | confirm) - {"selected"}, key=SET_KINDS.index)
     obj_ids = train.object_ids
     seed = preset.data.seed
     sets: dict[tuple[str, str], dict[int, np.ndarray]] = {}
