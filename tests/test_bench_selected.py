@@ -149,6 +149,10 @@ def test_schemes_select_in_parallel_processes_as_in_one(selected_run, tiny_run, 
 def test_preset_fields_of_the_selection_are_checked():
     assert not uses_selected(get_preset("small")) and uses_selected(get_preset("select"))
     assert "selected" not in get_preset("small").oracle_sets
+    # the confirming sets count only where the preset confirms something
+    quiet = get_preset("small").with_overrides(confirm=(), confirm_sets=("heuristic", "selected"))
+    assert "selected" not in quiet.used_kinds and not uses_selected(quiet)
+    assert uses_selected(quiet.with_overrides(confirm=(("offset", "mimo"),)))
     with pytest.raises(ConfigError, match="BenchPreset.select"):
         get_preset("small").with_overrides(select={"objective": "nope"})
     with pytest.raises(ConfigError, match="BenchPreset.select"):

@@ -11,6 +11,13 @@ from ..errors import ConfigError
 from ..segments import SegmentConfig, SegmentSet, cached_segments
 
 
+def _sensor_config(value: bool | SensorConfig) -> SensorConfig | None:
+    """A split's sensor flag as a model: a SensorConfig as given, True the default one, False none."""
+    if isinstance(value, SensorConfig):
+        return value
+    return SensorConfig() if value else None
+
+
 @dataclass(frozen=True)
 class DataConfig:
     """Sizes of the benchmark's synthetic dataset and segments."""
@@ -47,16 +54,12 @@ class DataConfig:
     @property
     def test_sensor_config(self) -> SensorConfig | None:
         """The test split's sensor model (None: exact depth)."""
-        if isinstance(self.test_sensor, SensorConfig):
-            return self.test_sensor
-        return SensorConfig() if self.test_sensor else None
+        return _sensor_config(self.test_sensor)
 
     @property
     def train_sensor_config(self) -> SensorConfig | None:
         """The training split's sensor model (None: exact depth)."""
-        if isinstance(self.train_sensor, SensorConfig):
-            return self.train_sensor
-        return SensorConfig() if self.train_sensor else None
+        return _sensor_config(self.train_sensor)
 
     def to_json(self) -> dict:
         """JSON-able fields; the sensors and distractors only when set (older records still match)."""
@@ -100,9 +103,9 @@ def prepare_data(out: str | Path, config: DataConfig, workers: int = 1, progress
                 or config.test_distractors > 0 or bool(config.train_sensor) or config.train_distractors > 0)
     if separate:
         test_root = out / "dataset_test"
-        sensor = config.test_sensor_config
-        test_common = {**common, "depth_noise": 0.0} if sensor is not None else common  # the sensor's own noise
-        tsensor = config.train_sensor_config
+        sensor, tsensor = config.test_sensor_config, config.train_sensor_config
+        # under a sensor model the split takes the sensor's own noise, not depth_noise
+        test_common = {**common, "depth_noise": 0.0} if sensor is not None else common
         train_common = {**common, "depth_noise": 0.0} if tsensor is not None else common
         generate_dataset(root, SynthConfig(scenes=config.scenes, images=config.images, splits=("train_pbr",),
                                            sensor=tsensor, distractors=config.train_distractors, **train_common),

@@ -102,11 +102,8 @@ def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, p
     out = Path(out)
     kdir = out / "keypoints"
     kdir.mkdir(parents=True, exist_ok=True)
-    from .presets import SET_KINDS
-
     # the selected set needs the validation split and a bank network: keygnet.bench.selected makes it
-    confirm = set(preset.confirm_sets) if preset.confirm else set()
-    kinds = sorted((set(preset.oracle_sets) | set(preset.net_sets) | confirm) - {"selected"}, key=SET_KINDS.index)
+    kinds = [k for k in preset.used_kinds if k != "selected"]
     obj_ids = train.object_ids
     seed = preset.data.seed
     sets: dict[tuple[str, str], dict[int, np.ndarray]] = {}

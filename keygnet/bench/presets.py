@@ -110,9 +110,9 @@ class BenchPreset:
         from ..keypoints.bank import BankConfig
         from ..pose.selection import SelectConfig
 
-        for name, cls, bad_keys in (("bank", BankConfig, ("seed",)), ("select", SelectConfig, ("seed",))):
+        for name, cls in (("bank", BankConfig), ("select", SelectConfig)):
             given = getattr(self, name)
-            if not isinstance(given, dict) or any(k in given for k in bad_keys):
+            if not isinstance(given, dict) or "seed" in given:
                 raise ConfigError(f"BenchPreset.{name}: a dict of {cls.__name__} fields other than seed (the data "
                                   f"seed is used); got {given!r}")
             try:
@@ -133,6 +133,13 @@ class BenchPreset:
     def target_error_of(self, scheme: str) -> float:
         """The validation vote error whose training time is reported: the preset's, else the scheme's own."""
         return float(self.target_error.get(scheme, get_scheme(scheme).target_error))
+
+    @property
+    def used_kinds(self) -> tuple[str, ...]:
+        """The keypoint-set kinds the run makes (SET_KINDS order): the oracle's, the networks', and the confirming
+        networks' when the preset confirms anything."""
+        used = {*self.oracle_sets, *self.net_sets, *(self.confirm_sets if self.confirm else ())}
+        return tuple(k for k in SET_KINDS if k in used)
 
     def regressor_config(self, scheme: str, mode: str, k: int, scale: float, seed: int,
                          overrides: dict[str, Any] | None = None):

@@ -344,13 +344,13 @@ def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> li
 
 
 def _field_defaults() -> dict[str, Any]:
-    """BenchPreset's fields that have defaults, with them (JSON-able)."""
+    """BenchPreset's fields that have defaults, with them (make them JSON with a json round trip)."""
     from dataclasses import MISSING, fields
 
     out: dict[str, Any] = {}
     for f in fields(BenchPreset):
         if f.default is not MISSING:
-            out[f.name] = list(f.default) if isinstance(f.default, tuple) else f.default
+            out[f.name] = f.default
         elif f.default_factory is not MISSING:
             out[f.name] = f.default_factory()
     return out

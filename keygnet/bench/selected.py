@@ -10,8 +10,9 @@ Per scheme, once per run (before any unit, so that every (scheme, mode, seed) gr
    `num_keypoints`-subset chosen by keygnet.pose.selection (`BenchPreset.select`; objective add_s by default).
 
 The chosen set is written to DIR/keypoints/<scheme>_selected.json (params: the bank's families, the chosen indices,
-the objective's values, the bank network, the seconds of its training, of the voting and of the search) and is then a keypoint set like the others:
-the units retrain networks on it (paired or dedicated), scored on the test data it never saw. The bank network is
+the objective's values, the bank network, the seconds of its training, of the voting and of the search) and is then
+a keypoint set like the others: the units retrain networks on it (paired or dedicated), scored on the test data it
+never saw. The bank network is
 not used for any unit's votes.
 """
 
@@ -35,7 +36,7 @@ KIND = "selected"
 
 def uses_selected(preset: BenchPreset) -> bool:
     """Whether the preset scores the selected set (oracle, networks or confirming networks)."""
-    return KIND in (*preset.oracle_sets, *preset.net_sets, *preset.confirm_sets)
+    return KIND in preset.used_kinds
 
 
 def bank_network_dir(out: Path, scheme: str, seed: int) -> Path:

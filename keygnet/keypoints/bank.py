@@ -91,6 +91,16 @@ def _rotation(rng: np.random.Generator) -> np.ndarray:
     return q
 
 
+def shell_family(radius: float) -> str:
+    """The family name of the shell at `radius` diameters ("shell_0.5")."""
+    return f"shell_{radius:g}"
+
+
+def box_family(scale: float) -> str:
+    """The family name of the box corners scaled by `scale` ("box_x2")."""
+    return f"box_x{scale:g}"
+
+
 def bank_candidates(model: Any, info: Any, config: BankConfig, obj_id: int) -> tuple[np.ndarray, list[str]]:
     """One object's candidates (M, 3) mm and their families: model an ObjectModel, info its ModelInfo (diameter)."""
     from .heuristics import bbox_corners, fps_keypoints, model_box
@@ -109,10 +119,10 @@ def bank_candidates(model: Any, info: Any, config: BankConfig, obj_id: int) -> t
             # each shell turned once more about the first, so that directions differ between shells
             turn = _rotation(np.random.default_rng([config.seed, int(obj_id), 7919, k + 1]))
             parts.append(c + r * diameter * (dirs @ turn.T))
-            fams += [f"shell_{r:g}"] * config.per_shell
+            fams += [shell_family(r)] * config.per_shell
     for s in config.box_scales:
         parts.append(bbox_corners(box, s, "center"))
-        fams += [f"box_x{s:g}"] * 8
+        fams += [box_family(s)] * 8
     return np.concatenate(parts, 0), fams
 
 
@@ -121,7 +131,7 @@ def build_bank(ds: Any, obj_ids: Sequence[int], config: BankConfig = BankConfig(
     """The bank of every object of a BopDataset: the families of `config`, then each extra set (name -> {obj_id:
     (K, 3) mm}, the same K for every object, every object present) appended in the given order."""
     extra = dict(extra or {})
-    own = {"fps", *(f"shell_{r:g}" for r in config.shells), *(f"box_x{s:g}" for s in config.box_scales)}
+    own = {"fps", *map(shell_family, config.shells), *map(box_family, config.box_scales)}
     for name, sets in extra.items():
         if name in own:
             raise ConfigError(f"build_bank: extra set {name!r} has the name of a bank family; name it apart")
@@ -168,4 +178,4 @@ def bank_from_keypoint_set(kp: Any) -> KeypointBank:
 
 
 __all__ = ["BankConfig", "KeypointBank", "bank_candidates", "bank_from_keypoint_set", "bank_keypoint_set",
-           "build_bank", "fibonacci_sphere"]
+           "box_family", "build_bank", "fibonacci_sphere", "shell_family"]
