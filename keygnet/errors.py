@@ -17,6 +17,11 @@ class DataError(KeygnetError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
+    def __reduce__(self):
+        # Rebuilt from its two fields, so that an error raised in a worker process (bench --workers, the parallel
+        # selection) reaches the parent as itself, not as a broken pool.
+        return (type(self), (self.path, self.problem))
+
 
 class ConfigError(KeygnetError, ValueError):
     """An invalid option or configuration value: names the field (or flag), the value and the allowed range.

@@ -101,6 +101,28 @@ def read_json(path: str | Path) -> Any:
         raise DataError(path, "not a text file (cannot decode as UTF-8)") from None
 
 
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write a text file atomically: a reader in another process sees the old file or the new one, never a part."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return path
+
+
+def copy_file_atomic(src: str | Path, dst: str | Path) -> Path:
+    """Copy src to dst atomically; an existing dst with the same bytes is left as it is (a resumed job that copies
+    again never rewrites a file that another process may be reading)."""
+    import filecmp
+    import shutil
+
+    src, dst = Path(src), Path(dst)
+    if dst.is_file() and filecmp.cmp(src, dst, shallow=False):
+        return dst
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
+    return dst
+
+
 def save_npz_atomic(path: str | Path, **arrays: np.ndarray) -> Path:
     """Write an uncompressed .npz atomically."""
     path = Path(path)

@@ -5,7 +5,7 @@ import os
 import pytest
 
 from keygnet.errors import ConfigError
-from keygnet.fileio import atomic_path, check_writable, write_json
+from keygnet.fileio import atomic_path, check_writable, copy_file_atomic, write_json, write_text_atomic
 
 
 @pytest.mark.parametrize("umask,mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
@@ -36,3 +36,22 @@ def test_check_writable_refuses_what_cannot_be_written_and_creates_nothing(tmp_p
     assert check_writable(tmp_path / "new" / "deep" / "out.npz") == tmp_path / "new" / "deep" / "out.npz"
     check_writable(tmp_path / "run", directory=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file.txt"]  # the check made nothing
+
+
+def test_copy_file_atomic_leaves_an_identical_file_alone(tmp_path):
+    src, dst = tmp_path / "src.ply", tmp_path / "out" / "dst.ply"
+    src.write_bytes(b"ply\n" + bytes(range(256)))
+    copy_file_atomic(src, dst)
+    assert dst.read_bytes() == src.read_bytes()
+    inode = dst.stat().st_ino
+    copy_file_atomic(src, dst)  # same bytes: not rewritten (a reader elsewhere keeps a whole file)
+    assert dst.stat().st_ino == inode
+    src.write_bytes(b"other")
+    copy_file_atomic(src, dst)  # other bytes: replaced by a rename, never truncated in place
+    assert dst.read_bytes() == b"other" and dst.stat().st_ino != inode
+    assert sorted(p.name for p in dst.parent.iterdir()) == ["dst.ply"]
+
+
+def test_write_text_atomic(tmp_path):
+    p = write_text_atomic(tmp_path / "info.md", "# info\n")
+    assert p.read_text() == "# info\n" and sorted(q.name for q in tmp_path.iterdir()) == ["info.md"]

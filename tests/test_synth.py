@@ -193,7 +193,11 @@ def test_same_seed_same_bytes_and_resume(tmp_path, lmo_root):
     (a / "test/000001/scene_gt_info.json").unlink()
     (a / "test/000001/rgb/000001.png").unlink()
     (a / "test/000000/rgb/000000.png").write_bytes(b"kept")
+    model = a / "models" / "obj_000009.ply"
+    inode = model.stat().st_ino
     generate_dataset(a, cfg, progress=False)
+    # the copied LM-O model is not rewritten on resume: a bench worker may be reading it while another resumes
+    assert model.stat().st_ino == inode
     h2 = _hashes(a)
     assert h2["test/000001/rgb/000001.png"] == ha["test/000001/rgb/000001.png"]
     assert h2["test/000001/scene_gt_info.json"] == ha["test/000001/scene_gt_info.json"]

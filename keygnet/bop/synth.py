@@ -28,7 +28,6 @@ import copy
 import functools
 import multiprocessing as mp
 import os
-import shutil
 import zlib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -39,7 +38,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..errors import ConfigError, DataError
-from ..fileio import read_json
+from ..fileio import copy_file_atomic, read_json, write_text_atomic
 from ..geometry import look_at_rotation, random_rotations
 from . import images as imgio
 from .dataset import BopDataset
@@ -213,9 +212,10 @@ def write_models(out: Path, selection: ObjectSelection, lmo_root: Path | None) -
         shipped_eval = read_models_info(eval_info_path) if eval_info_path.is_file() else shipped
         for oid in selection.lmo_ids:
             name = f"obj_{oid:06d}.ply"
-            shutil.copyfile(lmo_root / "models" / name, out / "models" / name)
+            copy_file_atomic(lmo_root / "models" / name, out / "models" / name)
             src_eval = lmo_root / "models_eval" / name
-            shutil.copyfile(src_eval if src_eval.is_file() else lmo_root / "models" / name, out / "models_eval" / name)
+            copy_file_atomic(src_eval if src_eval.is_file() else lmo_root / "models" / name,
+                             out / "models_eval" / name)
             info[oid] = shipped[oid].raw
             info_eval[oid] = shipped_eval.get(oid, shipped[oid]).raw
     for name in selection.shapes:
@@ -832,9 +832,9 @@ def generate_dataset(out: str | Path, config: SynthConfig | None = None, workers
     K = cfg.K_matrix
     write_bop_json(out / "camera.json", {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": cfg.depth_scale,
                                          "fx": K[0, 0], "fy": K[1, 1], "height": cfg.height, "width": cfg.width})
-    (out / "dataset_info.md").write_text(_dataset_info_md(cfg, selection))
+    write_text_atomic(out / "dataset_info.md", _dataset_info_md(cfg, selection))
     if not cfg_path.is_file() or force:
-        (cfg_path).write_text(bop_json_text(cfg_json))
+        write_text_atomic(cfg_path, bop_json_text(cfg_json))
 
     chunk = max(1, min(cfg.images, 10))
     tasks = []

@@ -20,7 +20,6 @@ import contextlib
 import csv
 import math
 import os
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +31,7 @@ import torch
 from ..bop.dataset import BopDataset
 from ..devices import resolve_device as _resolve_device
 from ..errors import ConfigError, DataError
-from ..fileio import atomic_path
+from ..fileio import atomic_path, copy_file_atomic
 from ..keypoints.io import KeypointSet, save_keypoints
 from ..model.keygnet import KeyGNet, ObjectFrames
 from ..segments import SegmentSet, dataset_root_of
@@ -516,7 +515,7 @@ def record_epoch(run: PreparedRun, prog: RunProgress, row: dict[str, Any], write
                  "dataset": str(Path(run.dataset_root).resolve()), "data": run.data_id}
         save_run_checkpoint(ckpt_path, state)
         if prog.best_epoch == epoch:
-            shutil.copyfile(ckpt_path, out / "best.pt")
+            copy_file_atomic(ckpt_path, out / "best.pt")
     _barrier(d)
 
 
