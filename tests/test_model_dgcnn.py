@@ -117,3 +117,52 @@ def test_dgcnn_official_variant_runs_and_has_the_official_widths():
     assert out.shape == (3, 6)
     out.sum().backward()
     assert all(p.grad is not None for p in net.parameters())
+
+
+def _loss_and_grads(net: DGCNN, x: torch.Tensor, rgb: torch.Tensor, double: bool):
+    x = x.detach().clone().requires_grad_(True)
+    y = net(x, rgb)
+    if double:  # the input-gradient penalty's shape: a backward through a gradient
+        (g,) = torch.autograd.grad(y.square().sum(), x, create_graph=True)
+        loss = g.square().sum()
+    else:
+        loss = y.square().sum()
+    return loss.detach(), torch.autograd.grad(loss, list(net.parameters()))
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_recompute_gives_the_same_numbers_and_keeps_fewer_activations(double):
+    """DGCNNConfig.recompute: the same loss and gradients bit for bit (single and double backward), while the
+    tensors autograd keeps outside the recomputed layers are a fraction of what the plain network keeps."""
+    torch.manual_seed(0)
+    cfg = DGCNNConfig(k=8, widths=(16, 16, 32), emb_dims=64, mlp=(32,), dropout=0.0)
+    plain = DGCNN(cfg, 9).double()
+    rc = DGCNN(DGCNNConfig(**{**cfg.__dict__, "recompute": True}), 9).double()
+    rc.load_state_dict(plain.state_dict())
+    x, rgb = torch.randn(2, 64, 3, dtype=torch.float64), torch.rand(2, 64, 3, dtype=torch.float64)
+    (la, ga), (lb, gb) = _loss_and_grads(plain, x, rgb, double), _loss_and_grads(rc, x, rgb, double)
+    assert torch.equal(la, lb) and all(torch.equal(a, b) for a, b in zip(ga, gb))
+
+    def kept(net):  # bytes of the per-point (B, N, C) tensors kept for the backward (weights aside)
+        seen: dict[int, int] = {}
+
+        def pack(t):
+            if t.dim() == 3 and t.shape[:2] == x.shape[:2]:
+                seen[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            net(x.clone().requires_grad_(True), rgb).sum()
+        return sum(seen.values())
+
+    assert 0 < kept(rc) < 0.2 * kept(plain)
+    rc.eval()  # not training: no recompute (nothing to save it for), same output
+    plain.eval()
+    assert torch.equal(rc(x, rgb), plain(x, rgb))
+
+
+def test_recompute_refuses_batchnorm():
+    from keygnet.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="recompute"):
+        DGCNNConfig(norm="batch", recompute=True)

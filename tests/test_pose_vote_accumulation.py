@@ -243,3 +243,31 @@ def test_accumulation_results_name_their_fields():
     a = np.random.default_rng(15).normal(size=(40, 3)) * 5 + 100
     ms = meanshift_modes(a[None], 20.0, rng=np.random.default_rng(0))
     assert ms.modes.shape == (1, 3) and ms.inliers.shape == (1, 40) and ms.modes[0] == pytest.approx(a.mean(0), abs=2.0)
+
+
+def test_select_consistent_scales_to_a_keypoint_bank():
+    """65 keypoints with 3 candidates each (3^65 combinations, 2^65 of the two best): the pick is the rigid set
+    (posed model keypoints), found by coordinate descent even where the decoy has the higher support, in a
+    fraction of a second and without building the combinations."""
+    import time
+
+    from keygnet.geometry import random_rotations
+
+    rng = np.random.default_rng(4)
+    model = rng.normal(size=(65, 3)) * 80.0
+    R = random_rotations(1, rng)[0]
+    posed = model @ R.T + np.array([10.0, -20.0, 600.0])
+    cands, sups, truth = [], [], []
+    for j in range(65):
+        decoys = posed[j] + rng.normal(size=(2, 3)) * 150.0
+        order = rng.permutation(3)
+        c = np.vstack([posed[j][None], decoys])[order]
+        s = np.array([1.0, 0.9, 0.8])[order] if j % 5 else np.array([0.5, 1.0, 0.9])[order]  # every 5th: decoy first
+        cands.append(c)
+        sups.append(s)
+        truth.append(int(np.flatnonzero(order == 0)[0]))
+    t0 = time.perf_counter()
+    picked = select_consistent(cands, sups, model)
+    assert time.perf_counter() - t0 < 5.0
+    assert picked.chosen.tolist() == truth
+    assert picked.keypoints == pytest.approx(posed)

@@ -384,3 +384,23 @@ def test_checkpoint_cloud_and_batch_loss_name_their_fields(tiny, tmp_path):
     with torch.no_grad():
         res = compute_loss(loaded.net, loaded.net, loaded.config, data, ids, noise, 0.3, 0.7, train=False)
     assert res.keypoints.shape == (4, loaded.config.num_keypoints, 3) and res.terms.per_segment.shape == (4,)
+
+
+def test_train_cli_recompute_flag_and_resume_across_it():
+    """--recompute sets DGCNNConfig.recompute; a run may be resumed with it on or off (same numbers, other memory),
+    but not with another architecture; a BatchNorm backbone refuses it."""
+    from keygnet.cli import build_parser
+    from keygnet.cli.train import build_config
+    from keygnet.errors import ConfigError
+    from keygnet.train.config import config_from_dict
+    from keygnet.train.trainer import _comparable
+
+    base = ["train", "--segments", "s.npz", "--out", "r", "--preset", "cpu"]
+    on = build_config(build_parser().parse_args(base + ["--recompute"]))
+    off = build_config(build_parser().parse_args(base))
+    assert on.model.recompute and not off.model.recompute
+    assert _comparable(on.to_dict(), off.to_dict())
+    other = config_from_dict({"model": {"k": 8}}, base=off)
+    assert not _comparable(on.to_dict(), other.to_dict())
+    with pytest.raises(ConfigError, match="recompute"):
+        config_from_dict({"model": {"norm": "batch", "recompute": True}}, base=off)

@@ -79,6 +79,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "object's model cloud, the read-out's input (model)")
     p.add_argument("--anchor-name", help="name of the keypoint set of --keep-separation-of / --start-from, for "
                                          "`keygnet compare` (default: its file stem)")
+    p.add_argument("--recompute", action="store_true",
+                   help="recompute the backbone's layers in the backward instead of keeping their activations "
+                        "(paper step at B 32: 2.8 -> 1.9 GB peak, same numbers, slower step; may be turned on or "
+                        "off when resuming)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_loss_arguments(p)
     p.set_defaults(func=run)
@@ -107,6 +111,9 @@ def build_config(args: argparse.Namespace):
         cfg.optim.lr = args.lr
     apply_loss_arguments(cfg.loss, args)
     cfg.loss.__post_init__()
+    if getattr(args, "recompute", False):
+        cfg.model.recompute = True
+        cfg.model.__post_init__()
     anchor_config(cfg, getattr(args, "start_from", None), getattr(args, "keep_separation_of", None),
                   getattr(args, "keep_separation_margin", 1.02), getattr(args, "anchor_name", None))
     return cfg.validate()

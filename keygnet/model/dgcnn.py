@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 import torch.nn.functional as F
@@ -31,7 +32,7 @@ from torch import nn
 from .edge_ops import edge_impl, gather_max_sum, knn
 
 __all__ = ["DGCNN", "DGCNNConfig", "EdgeConv", "NORMS", "PointLayer", "PointNorm", "TransformNet", "VectorNorm",
-           "edge_impl", "gather_max_sum", "global_index", "knn"]
+           "edge_impl", "gather_max_sum", "global_index", "knn", "recomputed"]
 
 NORMS: tuple[str, ...] = ("layer", "batch", "none")
 
@@ -40,6 +41,17 @@ def global_index(idx: torch.Tensor) -> torch.Tensor:
     """Per-sample neighbour indices (B, N, k) -> rows of the flattened (B*N) point array (B, N, k)."""
     b, n, _ = idx.shape
     return idx + (torch.arange(b, device=idx.device) * n).view(b, 1, 1)
+
+
+def recomputed(fn: Callable[..., torch.Tensor], *args: torch.Tensor, enabled: bool = True) -> torch.Tensor:
+    """fn(*args), with its intermediates recomputed in the backward instead of kept, when enabled and autograd
+    records (torch.utils.checkpoint, non-reentrant: a double backward through it works, as the input-gradient
+    penalty needs). Only the inputs are kept; fn must be deterministic and free of side effects."""
+    if enabled and torch.is_grad_enabled():
+        from torch.utils.checkpoint import checkpoint
+
+        return checkpoint(fn, *args, use_reentrant=False)
+    return fn(*args)
 
 
 def _kaiming_uniform(weight: torch.Tensor) -> None:
@@ -170,8 +182,9 @@ class TransformNet(nn.Module):
     original applies its 128-wide layer per edge before the max; here it runs per point after the max, 20x less work.)
     """
 
-    def __init__(self, norm: str = "layer", slope: float = 0.2):
+    def __init__(self, norm: str = "layer", slope: float = 0.2, recompute: bool = False):
         super().__init__()
+        self.recompute = recompute
         self.edge = EdgeConv(3, 64, norm, slope)
         self.conv2 = PointLayer(64, 128, norm, slope)
         self.conv3 = PointLayer(128, 1024, norm, slope)
@@ -186,7 +199,10 @@ class TransformNet(nn.Module):
         self.slope = slope
 
     def forward(self, xyz: torch.Tensor, gidx: torch.Tensor) -> torch.Tensor:
-        h = self.conv3(self.conv2(self.edge(xyz, gidx))).max(dim=1).values  # max: its backward scatters (B, C)
+        rc = self.recompute and self.training
+        h = recomputed(self.edge, xyz, gidx, enabled=rc)
+        h = recomputed(lambda e: self.conv3(self.conv2(e)), h, enabled=rc)
+        h = h.max(dim=1).values  # max: its backward scatters (B, C)
         h = F.leaky_relu(self.n1(self.fc1(h)), self.slope)
         h = F.leaky_relu(self.n2(self.fc2(h)), self.slope)
         return self.out(h).view(-1, 3, 3)
@@ -206,6 +222,11 @@ class DGCNNConfig:
     use_color: bool = True
     knn_first: str = "xyz"  # "xyz": first graph on coordinates; "all": on every input channel (official code)
     slope: float = 0.2
+    # recompute the EdgeConv and per-point layers in the backward (activation checkpointing) instead of keeping
+    # their intermediates: the saved activations of the paper step at B 32 fall from 1.43 to 0.27 GB, for about one
+    # more forward pass of those layers (docs/performance.md); layer or no norm only (BatchNorm's running statistics
+    # would be updated twice)
+    recompute: bool = False
 
     def __post_init__(self) -> None:
         self.widths = tuple(int(w) for w in self.widths)
@@ -215,6 +236,9 @@ class DGCNNConfig:
 
         if self.norm not in NORMS:
             raise ConfigError(f"DGCNNConfig.norm = {self.norm!r}: must be one of {', '.join(NORMS)}")
+        if self.recompute and self.norm == "batch":
+            raise ConfigError("DGCNNConfig.recompute needs norm 'layer' or 'none': recomputing a BatchNorm layer in "
+                              "the backward would update its running statistics twice")
         if self.knn_first not in ("xyz", "all"):
             raise ConfigError(f"DGCNNConfig.knn_first = {self.knn_first!r}: must be one of xyz, all")
         if not self.widths or min(self.widths + self.mlp, default=1) < 1:
@@ -233,7 +257,7 @@ class DGCNN(nn.Module):
         super().__init__()
         self.config = config
         c = config
-        self.transform = TransformNet(c.norm, c.slope) if c.transform else None
+        self.transform = TransformNet(c.norm, c.slope, c.recompute) if c.transform else None
         c_in = 6 if c.use_color else 3
         layers = []
         for w in c.widths:
@@ -255,6 +279,7 @@ class DGCNN(nn.Module):
                 dropout_noise: torch.Tensor | None = None) -> torch.Tensor:
         """xyz (B, N, 3) normalised, rgb (B, N, 3) in [0, 1]; dropout_noise (B, sum(mlp)) uniform [0, 1) or None."""
         c = self.config
+        rc = c.recompute and self.training
         if self.transform is not None:
             xyz = torch.bmm(xyz, self.transform(xyz, global_index(knn(xyz, c.k))))
         x = torch.cat([xyz, rgb], -1) if c.use_color else xyz
@@ -264,9 +289,9 @@ class DGCNN(nn.Module):
         for i, layer in enumerate(self.edges):
             if i > 0:
                 gidx = global_index(knn(x, c.k))
-            x = layer(x, gidx)
+            x = recomputed(layer, x, gidx, enabled=rc)
             feats.append(x)
-        h = self.emb(torch.cat(feats, -1))
+        h = recomputed(lambda *f: self.emb(torch.cat(f, -1)), *feats, enabled=rc)
         h = torch.cat([h.max(dim=1).values, h.mean(dim=1)], -1)  # amax's backward would compare all (B, N, C)
         offset = 0
         for fc, nrm in zip(self.fcs, self.fc_norms):

@@ -278,6 +278,30 @@ def radial_candidates(points: np.ndarray, radii: np.ndarray, config: RadialConfi
     return RadialCandidates(cands_a[strong], sup_a[strong])
 
 
+def _descend_consistent(cand_lists: Sequence[np.ndarray], sup_lists: Sequence[np.ndarray], kp_model: np.ndarray,
+                        passes: int = 4) -> list[int]:
+    """One candidate index per keypoint by coordinate descent on the rigid residual (rigid_residual of kp_model (K, 3)
+    onto the picked set), started from each keypoint's best-supported candidate: each pass changes a keypoint's pick
+    to its candidate of least residual with the others fixed (the current pick kept on ties), until a pass changes
+    nothing. K x candidates fits per pass instead of prod(candidates)."""
+    pick = [int(np.argmax(s)) for s in sup_lists]
+    for _ in range(passes):
+        changed = False
+        for j, cands in enumerate(cand_lists):
+            if len(cands) < 2:
+                continue
+            cur = np.stack([cand_lists[i][p] for i, p in enumerate(pick)])  # (K, 3)
+            trial = np.repeat(cur[None], len(cands), axis=0)  # (C_j, K, 3)
+            trial[:, j] = cands
+            resid = rigid_residual(np.broadcast_to(kp_model, trial.shape), trial)
+            best = int(np.argmin(resid))
+            if resid[best] < resid[pick[j]]:
+                pick[j], changed = best, True
+        if not changed:
+            break
+    return pick
+
+
 def select_consistent(candidates: Sequence[np.ndarray], supports: Sequence[np.ndarray], model_keypoints: np.ndarray,
                       max_combinations: int = 4096, tie_mm: float = 1.0,
                       surface_check: tuple[np.ndarray, np.ndarray] | None = None) -> ConsistentKeypoints:
@@ -300,6 +324,13 @@ def select_consistent(candidates: Sequence[np.ndarray], supports: Sequence[np.nd
     sizes = [len(candidates[j]) for j in have]
     cand_lists = [np.asarray(candidates[j], np.float64) for j in have]
     sup_lists = [np.asarray(supports[j], np.float64) for j in have]
+    if len(have) >= 3 and np.prod(np.minimum(sizes, 2), dtype=float) > max_combinations:
+        # too many keypoints to try every combination even of their two best (a keypoint bank votes 65 at once)
+        pick = _descend_consistent(cand_lists, sup_lists, kp_model[have])
+        for jj, j in enumerate(have):
+            out[j] = cand_lists[jj][pick[jj]]
+            chosen[j] = pick[jj]
+        return ConsistentKeypoints(out, chosen)
     if np.prod(sizes, dtype=float) > max_combinations:
         order = [np.argsort(-s, kind="stable")[:2] for s in sup_lists]
         cand_lists = [c[o] for c, o in zip(cand_lists, order)]

@@ -307,13 +307,15 @@ def _optimizer(config: TrainConfig, params) -> tuple[torch.optim.Optimizer, Any]
 
 
 def _comparable(a: dict, b: dict) -> bool:
-    """Whether two configs (dicts) describe the same run but for epochs (older field names read as today's)."""
+    """Whether two configs (dicts) describe the same run but for epochs and model.recompute (which changes the memory
+    a step takes, not its numbers); older field names read as today's."""
     try:
         a, b = config_from_dict(a).to_dict(), config_from_dict(b).to_dict()
     except ConfigError:
         return False
-    a.pop("epochs", None)
-    b.pop("epochs", None)
+    for d in (a, b):
+        d.pop("epochs", None)
+        d["model"].pop("recompute", None)
     return a == b
 
 
