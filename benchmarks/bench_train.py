@@ -118,6 +118,7 @@ def _step_child(spec: dict) -> dict:
     cfg.loss.gp_form = spec.get("gp_form", cfg.loss.gp_form)
     cfg.points = spec["n"]
     cfg.micro_batch = spec["micro"]
+    cfg.model.recompute = bool(spec.get("recompute", False))
     b = spec["b"]
     data, frames = synthetic_data(b, spec["n"], dev)
     core = _build(cfg, frames, dev)
@@ -321,6 +322,9 @@ def _edge_configs(args, quick: bool) -> list[dict]:
             {**base, "group": "paper", "preset": "paper", "b": b8, "micro": b8, "gp_form": "input"},
             {**base, "group": "paper", "preset": "paper", "b": b32, "micro": 0, "gp_form": "votes",
              "reps": 1},
+            # the same with the backbone recomputed in the backward (DGCNNConfig.recompute): the B 32 peak
+            {**base, "group": "paper", "preset": "paper", "b": b32, "micro": 0, "gp_form": "votes",
+             "reps": 1, "recompute": True},
             {**base, "group": "regressor", "arch": "regressor", "preset": "regressor-dgcnn", "b": 32,
              "n": 128 if quick else 256, "neighbours": 16, "num_keypoints": 9, "reps": 1 if quick else 3}]
     if not args.no_scaling:
@@ -347,7 +351,8 @@ def bench_edge(args, quick: bool) -> dict:
             for impl in order:
                 r = run_child({**cfg, "impl": impl})
                 runs.setdefault((ci, impl), []).append(r)
-                print(f"  round {rd} {cfg['group']:9} b={cfg['b']:<3} n={cfg['n']:<5} k={cfg['neighbours']:<3} "
+                what = cfg["group"] + ("+rc" if cfg.get("recompute") else "")
+                print(f"  round {rd} {what:9} b={cfg['b']:<3} n={cfg['n']:<5} k={cfg['neighbours']:<3} "
                       f"{str(cfg.get('gp_form')):6} {impl:9} {r['step_s']:8.3f} s  peak {r['peak_rss_gb']:.2f} GB  "
                       f"threads after {r['threads_after']}  {r['gflop'] or 0:.1f} GFLOP  "
                       f"matmul {r['matmul_gflops']:.0f} GFLOP/s",
@@ -361,6 +366,7 @@ def bench_edge(args, quick: bool) -> dict:
             gflop = rs[0]["gflop"]
             rows.append({"group": cfg["group"], "preset": cfg["preset"], "b": cfg["b"], "n": cfg["n"],
                          "k": cfg["neighbours"], "num_keypoints": cfg["num_keypoints"], "gp_form": cfg.get("gp_form"),
+                         "recompute": bool(cfg.get("recompute", False)),
                          "impl": impl, "threads": rs[0]["threads"] if "threads" in rs[0] else None,
                          "threads_after": [r["threads_after"] for r in rs], "step_s": step_s,
                          "step_s_rounds": [r["step_s"] for r in rs], "gflop": gflop, "matmul_gflops": mm,
@@ -373,7 +379,7 @@ def bench_edge(args, quick: bool) -> dict:
     for r in rows:  # ratios against the baseline row of the same configuration, same run
         if r["impl"] == "auto":
             base = next(x for x in rows if x["impl"] == "reference" and all(
-                x[f] == r[f] for f in ("group", "preset", "b", "n", "k", "gp_form")))
+                x[f] == r[f] for f in ("group", "preset", "b", "n", "k", "gp_form", "recompute")))
             r["speedup_vs_reference"] = base["step_s"] / r["step_s"]
             if r["x_floor"] and base["x_floor"]:  # the same ratio, each step first divided by its own floor
                 r["speedup_vs_reference_normalised"] = base["x_floor"] / r["x_floor"]
@@ -391,10 +397,11 @@ def bench_edge(args, quick: bool) -> dict:
         if r["impl"] != "auto":
             continue
         base = next(x for x in rows if x["impl"] == "reference" and all(
-            x[f] == r[f] for f in ("group", "preset", "b", "n", "k", "gp_form")))
+            x[f] == r[f] for f in ("group", "preset", "b", "n", "k", "gp_form", "recompute")))
         off = f"{r['ratio_vs_official_chained']:.1f}x" if "ratio_vs_official_chained" in r else "-"
         fl = r["floor_s"] or float("nan")
-        print(f"{r['group']:10} {r['b']:>3} {r['n']:>5} {r['k']:>3} {str(r['gp_form']):7} {r['step_s']:>8.3f} "
+        what = r["group"] + ("+rc" if r["recompute"] else "")
+        print(f"{what:10} {r['b']:>3} {r['n']:>5} {r['k']:>3} {str(r['gp_form']):7} {r['step_s']:>8.3f} "
               f"{base['step_s']:>8.3f} {r['speedup_vs_reference']:>5.2f}x "
               f"{r.get('speedup_vs_reference_normalised', float('nan')):>5.2f}x {r['gflop'] or 0:>7.1f} {fl:>7.3f} "
               f"{r['x_floor'] or float('nan'):>6.1f}x {r['peak_rss_gb']:>7.2f} {base['peak_rss_gb']:>7.2f} {off:>11}")
