@@ -10,7 +10,8 @@ import pytest
 
 from keygnet.bench import get_preset, run_bench
 from keygnet.bench.data import prepare_data
-from keygnet.bench.selected import bank_network_dir, selection_costs, uses_selected
+from keygnet.bench.layout import RunLayout
+from keygnet.bench.selected import selection_costs, uses_selected
 from keygnet.errors import ConfigError
 
 
@@ -72,7 +73,7 @@ def test_selected_set_is_the_library_selection_on_the_bank_networks_validation_v
         assert len(idx) == 8 and len(set(idx)) == 8
         np.testing.assert_allclose(kp.keypoints[o], bank.keypoints[o][idx], atol=1e-6)
         assert kp.params["families"][str(o)] == [bank.families[i] for i in idx]
-    reg = VoteRegressor.load(bank_network_dir(out, "offset", 0) / "regressor.pt")
+    reg = VoteRegressor.load(RunLayout(out).bank_dir("offset", 0) / "regressor.pt")
     kps = scheme_keypoints(bank.keypoints, model_centres(ds.models_info), "offset")
     M = len(bank.families)
     voted = vote_bank(val, kps, reg, PipelineConfig(scheme="offset"), fixed=(M,))
@@ -110,7 +111,7 @@ def test_selected_set_resumes_without_retraining(selected_run):
     assert res.computed == [] and res.trained == []
     assert (path.read_bytes(), path.stat().st_mtime_ns) == before
     # a killed selection (the set's file gone, the bank network finished) selects again without retraining, the same
-    ckpt = bank_network_dir(out, "offset", 0) / "regressor.pt"
+    ckpt = RunLayout(out).bank_dir("offset", 0) / "regressor.pt"
     t = ckpt.stat().st_mtime_ns
     path.unlink()
     run_bench(out, _preset(), progress=False)
@@ -129,7 +130,7 @@ def test_schemes_select_in_parallel_processes_as_in_one(selected_run, tiny_run, 
     out, _ = selected_run
     par = tmp_path / "par"
     _copy_data(tiny_run, par, ("offset_fps", "vector_fps"))
-    shutil.copytree(bank_network_dir(out, "offset", 0), bank_network_dir(par, "offset", 0))
+    shutil.copytree(RunLayout(out).bank_dir("offset", 0), RunLayout(par).bank_dir("offset", 0))
     preset = _preset().with_overrides(schemes=("offset", "vector"))
     data = prepare_data(par, preset.data, progress=False)
     ds = BopDataset(data.root)
@@ -143,7 +144,7 @@ def test_schemes_select_in_parallel_processes_as_in_one(selected_run, tiny_run, 
     a = json.loads((out / "keypoints" / "offset_selected.json").read_text())
     b = json.loads((par / "keypoints" / "offset_selected.json").read_text())
     assert a["params"]["indices"] == b["params"]["indices"]
-    assert (bank_network_dir(par, "vector", 0) / "regressor.pt").is_file()
+    assert (RunLayout(par).bank_dir("vector", 0) / "regressor.pt").is_file()
 
 
 def test_preset_fields_of_the_selection_are_checked():

@@ -21,6 +21,7 @@ from ..errors import ConfigError
 from ..keypoints.io import KeypointSet, load_keypoints, save_keypoints
 from ..pose.schemes import get_scheme
 from ..segments import SegmentSet
+from .layout import RunLayout
 from .presets import BenchPreset
 
 
@@ -65,7 +66,7 @@ def _train_keygnet(out: Path, ds, train: SegmentSet, preset: BenchPreset, scheme
     DIR/keygnet/<scheme> (DIR/keygnet/<scheme>-tight with the tighter bound)."""
     from ..train.trainer import train as train_keygnet
 
-    run = out / "keygnet" / (f"{scheme}-tight" if tight else scheme)
+    run = RunLayout(out).keygnet_run(scheme, tight)
     sch = get_scheme(scheme)
     if sch.vote_type is None:
         raise ConfigError(f"voting scheme {scheme!r} names no KeyGNet vote type: its keypoints cannot be learned")
@@ -100,8 +101,8 @@ def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, p
     from ..train.loss import LossConfig
 
     out = Path(out)
-    kdir = out / "keypoints"
-    kdir.mkdir(parents=True, exist_ok=True)
+    layout = RunLayout(out)
+    layout.keypoints.mkdir(parents=True, exist_ok=True)
     # the selected set needs the validation split and a bank network: keygnet.bench.selected makes it
     kinds = [k for k in preset.used_kinds if k != "selected"]
     obj_ids = train.object_ids
@@ -112,7 +113,7 @@ def keypoint_sets(out: str | Path, ds, train: SegmentSet, preset: BenchPreset, p
         sch = get_scheme(scheme)
         k = sch.num_keypoints
         for kind in kinds:
-            path = kdir / f"{scheme}_{set_name(scheme, kind)}.json"
+            path = layout.keypoint_file(scheme, set_name(scheme, kind))
             if path.is_file():
                 sets[(scheme, kind)] = dict(load_keypoints(path, known_obj_ids=None).keypoints)
                 continue

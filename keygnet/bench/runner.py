@@ -23,6 +23,7 @@ from ..fileio import read_json, write_json
 from ..segments import SegmentSet
 from .data import prepare_data
 from .keypoints import keypoint_sets, set_name
+from .layout import RunLayout, unit_name
 from .presets import BenchPreset
 from .selected import selected_sets, uses_selected, write_cost_table
 
@@ -41,11 +42,6 @@ class BenchResult:
     paths: dict[str, Path] = field(default_factory=dict)
     computed: list[str] = field(default_factory=list)  # units computed in this call (the rest were read back)
     trained: list[str] = field(default_factory=list)  # units whose networks trained in this call
-
-
-def unit_name(test: str, scheme: str, kp: str, mode: str) -> str:
-    """File-safe unit id, e.g. synth__offset__fps__mimo."""
-    return f"{test}__{scheme}__{kp}__{mode}"
 
 
 def _finite(v: Any) -> float | None:
@@ -257,9 +253,9 @@ class _Networks:
     """The vote networks of a run, trained (or read back from DIR/nets/) on first use and kept for the next units."""
 
     def __init__(self, preset: BenchPreset, trn: SegmentSet, val: SegmentSet, sets, centres, scale: float,
-                 obj_ids: list[int], ndir: Path, progress: bool):
+                 obj_ids: list[int], layout: RunLayout, progress: bool):
         self.preset, self.trn, self.val, self.sets, self.centres = preset, trn, val, sets, centres
-        self.scale, self.obj_ids, self.ndir, self.progress = scale, obj_ids, ndir, progress
+        self.scale, self.obj_ids, self.layout, self.progress = scale, obj_ids, layout, progress
         self.cache: dict[tuple, _Network] = {}
 
     def get(self, u: BenchUnit) -> _Network:
@@ -277,7 +273,7 @@ class _Networks:
             slices[kind] = slice(start, start + n)
             start += n
         label = "paired" if u.design == "paired" else set_name(u.scheme, u.kind)
-        run_dir = self.ndir / f"synth__{u.scheme}__{label}__{u.mode}__{u.design}__t{u.seed}"
+        run_dir = self.layout.network_dir(u.scheme, label, u.mode, u.design, u.seed)
         over = self.preset.confirm_regressor if u.design == "confirm" else None
         cfg = self.preset.regressor_config(u.scheme, u.mode, start, self.scale, u.seed, over)
         reg, history, now = self._trained(run_dir, kps, cfg)
@@ -285,7 +281,7 @@ class _Networks:
         if self.preset.refiner is not None:
             rcfg = self.preset.regressor_config(u.scheme, u.mode, start, self.scale, u.seed,
                                                 {**(over or {}), **self.preset.refiner, "frame": "pose"})
-            net.refiner, _, rnow = self._trained(run_dir.with_name(run_dir.name + "__refiner"), kps, rcfg)
+            net.refiner, _, rnow = self._trained(RunLayout.refiner_dir(run_dir), kps, rcfg)
             net.trained_now = net.trained_now or rnow
         self.cache = {key: net}  # one network in memory at a time: units of a network are consecutive
         return net
@@ -436,9 +432,8 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                 units += [BenchUnit(scheme, kind, mode, main_design, tseed) for kind in preset.net_sets]
                 if (scheme, mode) in preset.confirm:
                     units += [BenchUnit(scheme, kind, mode, "confirm", tseed) for kind in preset.confirm_sets]
-    udir, edir, ndir = out / "units", out / "estimates", out / "nets"
-    for d in (udir, edir, ndir):
-        d.mkdir(exist_ok=True)
+    layout = RunLayout(out)
+    layout.make_dirs()
     records: list[dict[str, Any]] = []
     computed: list[str] = []
     trained: list[str] = []
@@ -447,7 +442,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     elif workers > 1:
         from .parallel import run_groups
 
-        paths = [(u, udir / f"{u.name(t[0])}.json") for u in units for t in tests]
+        paths = [(u, layout.unit_file(u.name(t[0]))) for u in units for t in tests]
         missing = [(u, p) for u, p in paths if not p.is_file()]
         groups = list(dict.fromkeys((u.scheme, u.mode, u.seed) for u, _ in missing))
         if len(groups) > 1:
@@ -455,7 +450,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                                            progress)
     oracle_cfg = OracleConfig(preset.oracle_noise_mm, preset.oracle_noise_per_100mm, preset.oracle_outliers, seed,
                               preset.oracle_shared)
-    networks = _Networks(preset, trn, val, sets, centres, scale, obj_ids, ndir, progress)
+    networks = _Networks(preset, trn, val, sets, centres, scale, obj_ids, layout, progress)
     icp_models = {test: icp_model_points(tds, sorted(int(o) for o in tseg.object_ids), preset.model_points, seed)
                   for test, tds, _, tseg, _ in tests} if preset.icp else {}
     bar = tqdm(total=len(units) * len(tests), desc="benchmark units", unit="unit", disable=not progress)
@@ -465,8 +460,8 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
         k = len(next(iter(kps.values())))
         for test, tds, split, tseg, tmp in tests:
             name = u.name(test)
-            path = udir / f"{name}.json"
-            icp_path = udir / f"{name}__icp.json"
+            path = layout.unit_file(name)
+            icp_path = layout.unit_file(name, icp=True)
             with_icp = preset.icp and u.mode != "oracle"
             bar.set_postfix_str(name)
             if path.is_file() and (not with_icp or icp_path.is_file()):
@@ -511,7 +506,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                                         "val_err": None if u.design == "paired" else v["val_err"]}
             t0 = time.perf_counter()
             refine = None if u.mode == "oracle" or net.refiner is None else net.refiner_source(u)
-            poses, scores, stage1, parts = _evaluate(tds, split, tseg, kps, source, u.scheme, edir / f"{name}.csv",
+            poses, scores, stage1, parts = _evaluate(tds, split, tseg, kps, source, u.scheme, layout.estimate_file(name),
                                                      preset, tmp, progress=False, refine=refine)
             base["eval_s"] = time.perf_counter() - t0
             if u.mode != "oracle" and parts is not None:  # the test votes' error and its part shared by a segment
@@ -523,7 +518,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                    "history": history if u.design != "paired" else {}, "scores_ar": scores.get("ar")}
             if with_icp:  # the same poses refined by point-to-plane ICP on the segment's depth: their own rows
                 t0 = time.perf_counter()
-                ipo, isc = _icp_evaluate(tds, split, tseg, poses, icp_models[test], edir / f"{name}__icp.csv",
+                ipo, isc = _icp_evaluate(tds, split, tseg, poses, icp_models[test], layout.estimate_file(name, icp=True),
                                          preset)
                 ib = {**base, "keypoints": f"{kp_name}+icp", "kind": f"{kind}+icp", "refinement": "icp",
                       "eval_s": base["eval_s"] + time.perf_counter() - t0}
@@ -552,7 +547,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     result.paths["results.json"] = out / "results.json"
     con = bench_contrasts(records, preset)
     result.paths["contrasts.json"] = write_contrasts(out, con)
-    result.paths.update(write_report(out, rows, preset, units_dir=udir, contrasts=con))
+    result.paths.update(write_report(out, rows, preset, units_dir=layout.units, contrasts=con))
     if uses_selected(preset) and not preset.paired:
         result.paths.update(write_cost_table(out, preset))
     log = out / "runs.jsonl"

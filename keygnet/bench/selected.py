@@ -28,6 +28,7 @@ from ..errors import ConfigError
 from ..fileio import read_json, write_json
 from ..keypoints.io import KeypointSet, load_keypoints, save_keypoints
 from ..segments import SegmentSet
+from .layout import RunLayout
 from .presets import BenchPreset
 
 #: the kind's name (keygnet.bench.presets.SET_KINDS)
@@ -37,11 +38,6 @@ KIND = "selected"
 def uses_selected(preset: BenchPreset) -> bool:
     """Whether the preset scores the selected set (oracle, networks or confirming networks)."""
     return KIND in preset.used_kinds
-
-
-def bank_network_dir(out: Path, scheme: str, seed: int) -> Path:
-    """Where the bank network of a scheme trains: DIR/nets/bank__<scheme>__mimo__t<seed>."""
-    return Path(out) / "nets" / f"bank__{scheme}__mimo__t{seed}"
 
 
 def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, preset: BenchPreset, scheme: str,
@@ -68,7 +64,7 @@ def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet,
     M = len(bank.families)
     kps = scheme_keypoints(bank.keypoints, model_centres(ds.models_info), scheme)
     K = len(kps[obj_ids[0]])
-    run_dir = bank_network_dir(Path(out), scheme, seed)
+    run_dir = RunLayout(Path(out)).bank_dir(scheme, seed)
     if (run_dir / "regressor.pt").is_file() and (run_dir / "history.json").is_file():
         reg = VoteRegressor.load(run_dir / "regressor.pt", device=preset.device)
         history = read_json(run_dir / "history.json")
@@ -105,9 +101,9 @@ def selected_sets(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, pr
     schemes still to select run in that many spawned processes (keygnet.bench.parallel's thread share each)."""
     if not uses_selected(preset):
         return {}
-    kdir = Path(out) / "keypoints"
-    kdir.mkdir(parents=True, exist_ok=True)
-    todo = [s for s in preset.schemes if not (kdir / f"{s}_{KIND}.json").is_file()]
+    layout = RunLayout(Path(out))
+    layout.keypoints.mkdir(parents=True, exist_ok=True)
+    todo = [s for s in preset.schemes if not layout.keypoint_file(s, KIND).is_file()]
     if workers > 1 and len(todo) > 1:
         import concurrent.futures as cf
         import multiprocessing as mp
@@ -126,11 +122,11 @@ def selected_sets(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, pr
         todo = []
     for scheme in todo:
         t0 = time.perf_counter()
-        save_keypoints(kdir / f"{scheme}_{KIND}.json",
+        save_keypoints(layout.keypoint_file(scheme, KIND),
                        select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress))
         if timings is not None:
             timings[f"{scheme}_{KIND}"] = time.perf_counter() - t0
-    return {(s, KIND): dict(load_keypoints(kdir / f"{s}_{KIND}.json", known_obj_ids=None).keypoints)
+    return {(s, KIND): dict(load_keypoints(layout.keypoint_file(s, KIND), known_obj_ids=None).keypoints)
             for s in preset.schemes}
 
 
@@ -150,7 +146,7 @@ def _select_task(out: str, preset: BenchPreset, scheme: str, threads: int) -> fl
     trn, val = data.train.split(preset.val_fraction, preset.data.seed)
     kp = select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, dataset_scale(ds.models_info, obj_ids),
                           progress=False)
-    save_keypoints(Path(out) / "keypoints" / f"{scheme}_{KIND}.json", kp)
+    save_keypoints(RunLayout(Path(out)).keypoint_file(scheme, KIND), kp)
     return time.perf_counter() - t0
 
 
@@ -159,7 +155,7 @@ def selection_costs(out: str | Path, schemes: Mapping[str, Any] | list[str]) -> 
     training (its history, over resumes), of voting the bank on the validation split and of the search."""
     out_d: dict[str, dict[str, float]] = {}
     for scheme in schemes:
-        path = Path(out) / "keypoints" / f"{scheme}_{KIND}.json"
+        path = RunLayout(Path(out)).keypoint_file(scheme, KIND)
         if path.is_file():
             p = load_keypoints(path, known_obj_ids=None).params
             out_d[scheme] = {k: float(p[k]) for k in ("bank_train_s", "vote_s", "select_s") if k in p}
@@ -186,6 +182,7 @@ def cost_table(out: str | Path, preset: BenchPreset) -> list[dict[str, Any]]:
     from .keypoints import set_name
 
     out = Path(out)
+    layout = RunLayout(out)
     rows: list[dict[str, Any]] = []
     costs = selection_costs(out, list(preset.schemes))
     for scheme in preset.schemes:
@@ -195,17 +192,14 @@ def cost_table(out: str | Path, preset: BenchPreset) -> list[dict[str, Any]]:
             if kind == KIND:
                 keypoints_s = float(sum(costs.get(scheme, {}).values()))
             elif kind in ("keygnet", "keygnet-tight"):
-                keypoints_s = _keygnet_seconds(out / "keygnet" / (f"{scheme}-tight" if kind == "keygnet-tight"
-                                                                  else scheme))
+                keypoints_s = _keygnet_seconds(layout.keygnet_run(scheme, tight=kind == "keygnet-tight"))
             else:
                 keypoints_s = 0.0
             train_s = 0.0
-            for hist in (out / "nets").glob(f"synth__{scheme}__{name}__*/history.json"):
+            for hist in layout.set_histories(scheme, name):
                 train_s += float(sum(h[-1]["elapsed_s"] for h in read_json(hist).values() if h))
             eval_s = 0.0
-            for unit in (out / "units").glob(f"*__{scheme}__{name}__*.json"):
-                if unit.name.endswith("__icp.json") or "__oracle" in unit.name:
-                    continue
+            for unit in layout.set_units(scheme, name):
                 icp = unit.with_name(unit.stem + "__icp.json")
                 rec = read_json(icp if icp.is_file() else unit)  # the ICP unit's time includes its base's
                 eval_s += float(rec["rows"][0].get("eval_s") or 0.0)
