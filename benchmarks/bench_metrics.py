@@ -3,6 +3,8 @@
 Rows (errors per second, wall clock, best of --repeats alternating runs; CPU ms per error too, machines are shared):
 - MSSD with 315 symmetries (a continuous symmetry, as `max_sym_disc_step` 0.01 gives), MSPD with 315 and with the
   eggbox's own 2 symmetries, ADD-S (ADI), ADD: the real LM-O eggbox evaluation model (7862 vertices);
+- MSSD and MSPD with 315 symmetries and MSPD with its own symmetries on the glue's evaluation model (the speed-up
+  depends on the model: the loop's cost grows with the vertices, ours less);
 - VSD (10 taus) on the real 640x480 LM-O frame with its measured depth, ray-cast renders.
 The loop is bop_toolkit_lib.pose_error's algorithm written out (per pose, per symmetry, numpy; ADI builds a KD-tree
 on the estimate-posed points; VSD renders both poses at full image size and works on full images). Each row also
@@ -135,35 +137,52 @@ def main() -> int:
     args = ap.parse_args()
     ds = BopDataset(args.lmo_root)
     rec = ds.split("test").scene(2).image(3)
-    obj_id = 10
-    gt = [g for g in rec.gts if g.obj_id == obj_id][0]
-    pts = ds.model(obj_id, eval=True).vertices
-    info = ds.models_info[obj_id]
     K = rec.K
     depth = rec.depth()
-    cont = symmetry_transformations({"diameter": info.diameter,
-                                     "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]})
-    own = symmetry_transformations(info)
     renderer = Renderer.from_dataset(ds, eval=True)
     rng = np.random.default_rng(args.seed)
     n_loop = {"slow": 3 if args.quick else 12, "fast": 10 if args.quick else 60, "vsd": 3 if args.quick else 20}
     n_ours = {"slow": 30 if args.quick else 400, "fast": 30 if args.quick else 200, "vsd": 6 if args.quick else 40}
-    mp = ModelPoints(pts)
-    _ = mp.nn_index, mp.query_points, mp.delaunay, mp.walk_queries, mp.hull_features, mp.hull_subset(32), mp.hull_subset(64)  # built once per model, as in an evaluation
+
+    def model(obj_id: int):
+        """(GT of obj_id in the frame, its eval vertices, ModelPoints built once, the 315-step continuous symmetry
+        about z, its own symmetries, its diameter)."""
+        gt = [g for g in rec.gts if g.obj_id == obj_id][0]
+        pts = ds.model(obj_id, eval=True).vertices
+        info = ds.models_info[obj_id]
+        cont = symmetry_transformations({"diameter": info.diameter,
+                                         "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]})
+        mp = ModelPoints(pts)
+        _ = mp.nn_index, mp.query_points, mp.delaunay, mp.walk_queries, mp.hull_features, mp.hull_subset(32), \
+            mp.hull_subset(64)  # built once per model, as in an evaluation
+        return gt, pts, mp, cont, symmetry_transformations(info), float(info.diameter)
+
+    egg, glue = model(10), model(11)  # the eggbox (7862 eval vertices) and the glue, both symmetric in LM-O
+    obj_id = 10
+    gt, pts, mp, cont, own, diameter = egg
     renderer.caster(obj_id)._get_scene()
+    _, gpts, gmp, gcont, gown, _ = glue
     cases = [
-        ("MSSD, 315 symmetries", "slow", lambda a: loop_mssd(*a, pts, cont), lambda a: mssd(*a, mp, cont)),
-        ("MSPD, 315 symmetries", "slow", lambda a: loop_mspd(*a, K, pts, cont), lambda a: mspd(*a, K, mp, cont)),
-        ("MSPD, eggbox (2 symmetries)", "fast", lambda a: loop_mspd(*a, K, pts, own), lambda a: mspd(*a, K, mp, own)),
-        ("ADD-S (ADI)", "fast", lambda a: loop_adi(*a, pts), lambda a: adi(*a, mp)),
-        ("ADD", "fast", lambda a: loop_add(*a, pts), lambda a: add(*a, mp)),
-        ("VSD 640x480, 10 taus", "vsd", lambda a: loop_vsd(*a, depth, K, renderer, obj_id, info.diameter),
-         lambda a: vsd(*a, depth, K, renderer, obj_id, info.diameter)),
+        ("MSSD, 315 symmetries", "slow", egg[0], lambda a: loop_mssd(*a, pts, cont), lambda a: mssd(*a, mp, cont)),
+        ("MSPD, 315 symmetries", "slow", egg[0], lambda a: loop_mspd(*a, K, pts, cont),
+         lambda a: mspd(*a, K, mp, cont)),
+        ("MSPD, eggbox (2 symmetries)", "fast", egg[0], lambda a: loop_mspd(*a, K, pts, own),
+         lambda a: mspd(*a, K, mp, own)),
+        ("MSSD, glue, 315 symmetries", "slow", glue[0], lambda a: loop_mssd(*a, gpts, gcont),
+         lambda a: mssd(*a, gmp, gcont)),
+        ("MSPD, glue, 315 symmetries", "slow", glue[0], lambda a: loop_mspd(*a, K, gpts, gcont),
+         lambda a: mspd(*a, K, gmp, gcont)),
+        (f"MSPD, glue ({len(gown)} symmetries)", "fast", glue[0], lambda a: loop_mspd(*a, K, gpts, gown),
+         lambda a: mspd(*a, K, gmp, gown)),
+        ("ADD-S (ADI)", "fast", egg[0], lambda a: loop_adi(*a, pts), lambda a: adi(*a, mp)),
+        ("ADD", "fast", egg[0], lambda a: loop_add(*a, pts), lambda a: add(*a, mp)),
+        ("VSD 640x480, 10 taus", "vsd", egg[0], lambda a: loop_vsd(*a, depth, K, renderer, obj_id, diameter),
+         lambda a: vsd(*a, depth, K, renderer, obj_id, diameter)),
     ]
     rows = []
     reps = 1 if args.quick else args.repeats
-    for name, size, loop_fn, ours_fn in cases:
-        poses = _poses(rng, gt.R, gt.t, max(n_loop[size], n_ours[size]))
+    for name, size, case_gt, loop_fn, ours_fn in cases:
+        poses = _poses(rng, case_gt.R, case_gt.t, max(n_loop[size], n_ours[size]))
         sub = tuple(p[:n_loop[size]] for p in poses)
         t_loop = c_loop = t_ours = c_ours = np.inf
         for _ in range(reps):  # alternate, keep the best of each: the machine is shared
@@ -183,7 +202,8 @@ def main() -> int:
     for r in rows:
         print(f"{r['error']:30s} {r['loop_per_s']:10.1f} {r['ours_per_s']:11.1f} {r['speedup']:7.1f}x "
               f"{r['loop_cpu_ms_per_error']:12.2f} {r['ours_cpu_ms_per_error']:12.3f} {r['max_rel_diff']:13.2e}")
-    meta = {"repeats": reps, "model": f"lmo obj {obj_id} models_eval ({len(pts)} vertices)", "image": "lmo test 2/3, 640x480",
+    meta = {"repeats": reps, "model": f"lmo obj {obj_id} models_eval ({len(pts)} vertices); glue rows: obj 11 "
+                                      f"({len(gpts)} vertices)", "image": "lmo test 2/3, 640x480",
             "quick": args.quick, "seed": args.seed, "cpu_count": os.cpu_count(), "python": platform.python_version(),
             "numpy": np.__version__, "load_avg": os.getloadavg() if hasattr(os, "getloadavg") else None}
     if args.out:
