@@ -272,3 +272,32 @@ def test_prepare_real_lmo_names_dataset_and_segments(tmp_path):
     assert set(real.segments.object_ids) <= set(real.dataset.obj_ids)
     again = prepare_real_lmo(tmp_path, get_preset("tiny"), progress=False)  # from the cache
     assert len(again.segments) == len(real.segments)
+
+
+def test_contrasts_put_the_selected_set_against_every_learned_set():
+    """bench_contrasts: with the selected kind in a preset, contrasts.json has selected − KeyGNet beside selected −
+    heuristic (a set that could replace either is judged against both); without it, only the heuristic pairs."""
+    import dataclasses
+
+    import numpy as np
+
+    from keygnet.bench.runner import bench_contrasts
+
+    def record(kp, kind, mode, seed, p):
+        oks = (np.random.default_rng(seed * 100 + len(kp)).random(40) < p).tolist()
+        inst = [{"scene_id": 0, "im_id": i, "obj_id": 1, "gt_id": 0, "err_mm": 1.0 if v else 99.0,
+                 "diameter_mm": 100.0, "symmetric": False, "ok": bool(v)} for i, v in enumerate(oks)]
+        base = {"scheme": "radial", "keypoints": kp, "kind": kind, "mode": mode, "test": "synth"}
+        rows = [{**base, "obj_id": o, "add_s": float(np.mean(oks)), "ar": 0.5} for o in ("all", 1)]
+        return {"unit": f"synth__radial__{kp}__{mode}__dedicated__t{seed}", "rows": rows, "instances": inst,
+                "seed": seed}
+
+    recs = [record(kp, kind, mode, s, p) for s in (0, 1) for mode in ("siso", "mimo")
+            for kp, kind, p in (("bbox", "heuristic", 0.2), ("keygnet", "keygnet", 0.2), ("selected", "selected", 0.6))]
+    preset = dataclasses.replace(get_preset("select"), schemes=("radial",))
+    pairs = {(r["a"], r["b"], r["mode"]) for r in bench_contrasts(recs, preset) if r["obj_id"] == "all"}
+    for mode in ("siso", "mimo"):
+        assert {("bbox", "keygnet", mode), ("bbox", "selected", mode), ("keygnet", "selected", mode)} <= pairs
+    plain = dataclasses.replace(preset, net_sets=("heuristic", "keygnet"), oracle_sets=("heuristic", "keygnet"))
+    pairs = {(r["a"], r["b"]) for r in bench_contrasts([r for r in recs if r["rows"][0]["kind"] != "selected"], plain)}
+    assert ("keygnet", "selected") not in pairs and ("bbox", "keygnet") in pairs

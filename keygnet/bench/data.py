@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any, NamedTuple
 
 from ..bop.sensor import SensorConfig
 from ..bop.synth import SynthConfig, default_lmo_root, generate_dataset
@@ -123,3 +124,34 @@ def prepare_data(out: str | Path, config: DataConfig, workers: int = 1, progress
     segs = {split: cached_segments(sroot, split, seg_cfg, out / f"segments_{split}.npz", workers, progress)
             for split, sroot in (("train_pbr", root), ("test", test_root))}
     return BenchData(root, segs["train_pbr"], segs["test"], test_root if separate else None)
+
+
+class SplitData(NamedTuple):
+    """A run's data as its networks use it.
+
+    data: the BenchData (dataset roots, train and test segments)
+    dataset: a BopDataset over data.root (models, models_info)
+    obj_ids: the objects of the training segments, sorted
+    train, val: the training segments split for the regressors (val_fraction, the data seed)
+    scale: the regressors' input scale for these objects, mm (keygnet.pose.regressor.dataset_scale)
+    """
+
+    data: BenchData
+    dataset: Any
+    obj_ids: list[int]
+    train: SegmentSet
+    val: SegmentSet
+    scale: float
+
+
+def split_data(out: str | Path, config: DataConfig, val_fraction: float, workers: int = 1,
+               progress: bool = True) -> SplitData:
+    """prepare_data, then the regressors' train / validation split: what the runner and the selection share."""
+    from ..bop.dataset import BopDataset
+    from ..pose.regressor import dataset_scale
+
+    data = prepare_data(out, config, workers=workers, progress=progress)
+    ds = BopDataset(data.root)
+    obj_ids = sorted(int(o) for o in data.train.object_ids)
+    trn, val = data.train.split(val_fraction, config.seed)
+    return SplitData(data, ds, obj_ids, trn, val, float(dataset_scale(ds.models_info, obj_ids)))

@@ -21,7 +21,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..fileio import read_json, write_json
 from ..segments import SegmentSet
-from .data import prepare_data
+from .data import split_data
 from .keypoints import keypoint_sets, set_name
 from .layout import RunLayout, unit_name
 from .presets import BenchPreset
@@ -319,8 +319,8 @@ def pooled_rows(records: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 
 def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> list[dict[str, Any]]:
-    """contrasts.json rows: per test and scheme, every set against the heuristic in each mode (b − a), each set's
-    SISO − MIMO gap, and how each learned set changes that gap (paired over the instances and training seeds both
+    """contrasts.json rows: per test and scheme, every set against the heuristic in each mode (b − a), the selected
+    set (when the preset has it) against every learned set too, each set's SISO − MIMO gap, and how each learned set changes that gap (paired over the instances and training seeds both
     sides have); the confirming dedicated networks ("<set>/dedicated") and the ICP-refined poses ("<set>+icp")
     against their own heuristic."""
     from .stats import ContrastSpec, contrasts, gap_contrasts
@@ -333,6 +333,9 @@ def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> li
             names = [set_name(scheme, k) + suffix for k in kinds]
             heur, learned = names[0], names[1:]
             pairs: list = [(heur, n) for n in learned]
+            if "selected" in kinds:  # the selected set is judged against every set it could replace
+                sel = names[kinds.index("selected")]
+                pairs += [(n, sel) for n in learned if n != sel]
             pairs += [ContrastSpec(n, n, "mimo", "siso") for n in names]
             out += contrasts(recs, pairs)
             out += gap_contrasts(recs, [(heur, n) for n in learned])
@@ -386,7 +389,6 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     from ..bop.dataset import BopDataset
     from ..pose.oracle import OracleConfig, OracleVotes
     from ..pose.pipeline import icp_model_points, tiebreak_model_points
-    from ..pose.regressor import dataset_scale
     from ..pose.schemes import SCHEMES
     from ..pose.vote_targets import model_centres, scheme_keypoints
     from .report import write_contrasts, write_report
@@ -399,15 +401,11 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
 
         torch.set_num_threads(preset.num_threads)
     t_start = time.perf_counter()
-    data = prepare_data(out, preset.data, workers=workers, progress=progress)
-    ds = BopDataset(data.root)
-    obj_ids = sorted(int(o) for o in data.train.object_ids)
+    data, ds, obj_ids, trn, val, scale = split_data(out, preset.data, preset.val_fraction, workers, progress)
     timings: dict[str, float] = {}
     sets = keypoint_sets(out, ds, data.train, preset, progress=progress, timings=timings)
     centres = model_centres(ds.models_info)
     seed = preset.data.seed
-    trn, val = data.train.split(preset.val_fraction, seed)
-    scale = dataset_scale(ds.models_info, obj_ids)
     sets.update(selected_sets(out, ds, trn, val, preset, obj_ids, scale, progress=progress, timings=timings,
                               workers=workers if group is None else 1))
     mp = tiebreak_model_points(ds, obj_ids, preset.model_points, seed)

@@ -134,18 +134,12 @@ def _select_task(out: str, preset: BenchPreset, scheme: str, threads: int) -> fl
     """A worker's task: one scheme's selected set from the run's data on disk, written to DIR/keypoints/; its
     seconds."""
     from .. import jit
-    from ..bop.dataset import BopDataset
-    from ..pose.regressor import dataset_scale
-    from .data import prepare_data
+    from .data import split_data
 
     jit.set_threads(threads)
     t0 = time.perf_counter()
-    data = prepare_data(Path(out), preset.data, progress=False)
-    ds = BopDataset(data.root)
-    obj_ids = sorted(int(o) for o in data.train.object_ids)
-    trn, val = data.train.split(preset.val_fraction, preset.data.seed)
-    kp = select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, dataset_scale(ds.models_info, obj_ids),
-                          progress=False)
+    _, ds, obj_ids, trn, val, scale = split_data(Path(out), preset.data, preset.val_fraction, progress=False)
+    kp = select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress=False)
     save_keypoints(RunLayout(Path(out)).keypoint_file(scheme, KIND), kp)
     return time.perf_counter() - t0
 
