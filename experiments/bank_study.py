@@ -9,8 +9,8 @@ bench's validation split, the sensor-model test scenes) and its keypoint sets (D
 2. one MIMO vote network on all of it, the bench's `small` regressor (first network only, no refiner);
 3. the error model on the validation segments (keygnet.pose.error_model: the fitted oracle noise, tables by
    distance, surface distance, visibility and family, the W1-beyond-distance test);
-4. per object the N-subset chosen on the validation segments (keygnet.pose.selection; objective add_s, and kp_err
-   for comparison);
+4. per object the N-subset chosen on the validation segments (keygnet.pose.selection; objective add_s, and
+   add_s_auc and kp_err for comparison);
 5. on the test segments, every set's pooled ADD(S) (< 0.1 d, ADI for the symmetric objects; over segments, not BOP
    targets) from the same network's votes, with a 95 % bootstrap interval and the paired difference to the
    heuristic; and the same for the oracle with the fitted noise: does the calibrated oracle rank the sets as the
@@ -136,7 +136,7 @@ def main() -> int:
     dia = {o: float(info[o].diameter) for o in objs}
     sym = {o: bool(info[o].is_symmetric) for o in objs}
     chosen = {}
-    for obj in ("add_s", "kp_err"):
+    for obj in ("add_s", "add_s_auc", "kp_err"):
         t1 = time.perf_counter()
         sel = select_subsets(bv_val, pts, dia, sym, SelectConfig(num_keypoints=n, objective=obj, seed=args.seed),
                              obj_ids=sorted(int(o) for o in val.object_ids), progress=True)
