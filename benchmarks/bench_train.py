@@ -338,6 +338,15 @@ def _edge_configs(args, quick: bool) -> list[dict]:
     return rows
 
 
+#: the fields that make two edge rows the same step configuration (ours and its baseline differ only in impl)
+EDGE_CONFIG_FIELDS = ("group", "preset", "b", "n", "k", "gp_form", "recompute")
+
+
+def _baseline_of(rows: list[dict], r: dict) -> dict:
+    """The materialising baseline's row of the same configuration as row r."""
+    return next(x for x in rows if x["impl"] == "reference" and all(x[f] == r[f] for f in EDGE_CONFIG_FIELDS))
+
+
 def bench_edge(args, quick: bool) -> dict:
     """Fused EdgeConv vs the materialising baseline, A/B interleaved in fresh processes; the scaling table."""
     configs = _edge_configs(args, quick)
@@ -378,8 +387,7 @@ def bench_edge(args, quick: bool) -> dict:
                          "peak_rss_gb": max(r["peak_rss_gb"] for r in rs), "rounds": len(rs)})
     for r in rows:  # ratios against the baseline row of the same configuration, same run
         if r["impl"] == "auto":
-            base = next(x for x in rows if x["impl"] == "reference" and all(
-                x[f] == r[f] for f in ("group", "preset", "b", "n", "k", "gp_form", "recompute")))
+            base = _baseline_of(rows, r)
             r["speedup_vs_reference"] = base["step_s"] / r["step_s"]
             if r["x_floor"] and base["x_floor"]:  # the same ratio, each step first divided by its own floor
                 r["speedup_vs_reference_normalised"] = base["x_floor"] / r["x_floor"]
@@ -396,8 +404,7 @@ def bench_edge(args, quick: bool) -> dict:
     for r in rows:
         if r["impl"] != "auto":
             continue
-        base = next(x for x in rows if x["impl"] == "reference" and all(
-            x[f] == r[f] for f in ("group", "preset", "b", "n", "k", "gp_form", "recompute")))
+        base = _baseline_of(rows, r)
         off = f"{r['ratio_vs_official_chained']:.1f}x" if "ratio_vs_official_chained" in r else "-"
         fl = r["floor_s"] or float("nan")
         what = r["group"] + ("+rc" if r["recompute"] else "")

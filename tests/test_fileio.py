@@ -43,9 +43,10 @@ def test_copy_file_atomic_leaves_an_identical_file_alone(tmp_path):
     src.write_bytes(b"ply\n" + bytes(range(256)))
     copy_file_atomic(src, dst)
     assert dst.read_bytes() == src.read_bytes()
+    os.utime(dst, ns=(10**9, 10**9))  # a known mtime: a rewrite in place would change it
     inode = dst.stat().st_ino
     copy_file_atomic(src, dst)  # same bytes: not rewritten (a reader elsewhere keeps a whole file)
-    assert dst.stat().st_ino == inode
+    assert dst.stat().st_ino == inode and dst.stat().st_mtime_ns == 10**9
     src.write_bytes(b"other")
     copy_file_atomic(src, dst)  # other bytes: replaced by a rename, never truncated in place
     assert dst.read_bytes() == b"other" and dst.stat().st_ino != inode

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
 import numpy as np
+import os
+
 import pytest
 
 from keygnet.bop.dataset import BopDataset
@@ -194,10 +197,11 @@ def test_same_seed_same_bytes_and_resume(tmp_path, lmo_root):
     (a / "test/000001/rgb/000001.png").unlink()
     (a / "test/000000/rgb/000000.png").write_bytes(b"kept")
     model = a / "models" / "obj_000009.ply"
+    os.utime(model, ns=(10**9, 10**9))  # a known mtime: a rewrite in place would change it, a replace the inode
     inode = model.stat().st_ino
     generate_dataset(a, cfg, progress=False)
     # the copied LM-O model is not rewritten on resume: a bench worker may be reading it while another resumes
-    assert model.stat().st_ino == inode
+    assert model.stat().st_ino == inode and model.stat().st_mtime_ns == 10**9
     h2 = _hashes(a)
     assert h2["test/000001/rgb/000001.png"] == ha["test/000001/rgb/000001.png"]
     assert h2["test/000001/scene_gt_info.json"] == ha["test/000001/scene_gt_info.json"]

@@ -320,9 +320,9 @@ def pooled_rows(records: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 def bench_contrasts(records: list[Mapping[str, Any]], preset: BenchPreset) -> list[dict[str, Any]]:
     """contrasts.json rows: per test and scheme, every set against the heuristic in each mode (b − a), the selected
-    set (when the preset has it) against every learned set too, each set's SISO − MIMO gap, and how each learned set changes that gap (paired over the instances and training seeds both
-    sides have); the confirming dedicated networks ("<set>/dedicated") and the ICP-refined poses ("<set>+icp")
-    against their own heuristic."""
+    set (when the preset has it) against every learned set too, each set's SISO − MIMO gap, and how each learned set
+    changes that gap (paired over the instances and training seeds both sides have); the confirming dedicated
+    networks ("<set>/dedicated") and the ICP-refined poses ("<set>+icp") against their own heuristic."""
     from .stats import ContrastSpec, contrasts, gap_contrasts
 
     out: list[dict[str, Any]] = []
@@ -504,8 +504,9 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                                         "val_err": None if u.design == "paired" else v["val_err"]}
             t0 = time.perf_counter()
             refine = None if u.mode == "oracle" or net.refiner is None else net.refiner_source(u)
-            poses, scores, stage1, parts = _evaluate(tds, split, tseg, kps, source, u.scheme, layout.estimate_file(name),
-                                                     preset, tmp, progress=False, refine=refine)
+            poses, scores, stage1, parts = _evaluate(tds, split, tseg, kps, source, u.scheme,
+                                                     layout.estimate_file(name), preset, tmp, progress=False,
+                                                     refine=refine)
             base["eval_s"] = time.perf_counter() - t0
             if u.mode != "oracle" and parts is not None:  # the test votes' error and its part shared by a segment
                 base.update(test_vote_err=parts.total, test_vote_shared=parts.shared)
@@ -516,8 +517,8 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                    "history": history if u.design != "paired" else {}, "scores_ar": scores.get("ar")}
             if with_icp:  # the same poses refined by point-to-plane ICP on the segment's depth: their own rows
                 t0 = time.perf_counter()
-                ipo, isc = _icp_evaluate(tds, split, tseg, poses, icp_models[test], layout.estimate_file(name, icp=True),
-                                         preset)
+                ipo, isc = _icp_evaluate(tds, split, tseg, poses, icp_models[test],
+                                         layout.estimate_file(name, icp=True), preset)
                 ib = {**base, "keypoints": f"{kp_name}+icp", "kind": f"{kind}+icp", "refinement": "icp",
                       "eval_s": base["eval_s"] + time.perf_counter() - t0}
                 irec = {"unit": f"{name}__icp", "seed": u.seed, "instances": _instances(isc), "history": {},

@@ -12,8 +12,7 @@ Per scheme, once per run (before any unit, so that every (scheme, mode, seed) gr
 The chosen set is written to DIR/keypoints/<scheme>_selected.json (params: the bank's families, the chosen indices,
 the objective's values, the bank network, the seconds of its training, of the voting and of the search) and is then
 a keypoint set like the others: the units retrain networks on it (paired or dedicated), scored on the test data it
-never saw. The bank network is
-not used for any unit's votes.
+never saw. The bank network is not used for any unit's votes.
 """
 
 from __future__ import annotations
@@ -25,7 +24,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..errors import ConfigError
-from ..fileio import read_json, write_json
+from ..fileio import read_json, write_json, write_text_atomic
 from ..keypoints.io import KeypointSet, load_keypoints, save_keypoints
 from ..segments import SegmentSet
 from .layout import RunLayout
@@ -194,7 +193,7 @@ def cost_table(out: str | Path, preset: BenchPreset) -> list[dict[str, Any]]:
                 train_s += float(sum(h[-1]["elapsed_s"] for h in read_json(hist).values() if h))
             eval_s = 0.0
             for unit in layout.set_units(scheme, name):
-                icp = unit.with_name(unit.stem + "__icp.json")
+                icp = layout.unit_file(unit.stem, icp=True)
                 rec = read_json(icp if icp.is_file() else unit)  # the ICP unit's time includes its base's
                 eval_s += float(rec["rows"][0].get("eval_s") or 0.0)
             srows.append({"scheme": scheme, "keypoints": name, "keypoints_s": keypoints_s, "train_s": train_s,
@@ -221,6 +220,5 @@ def write_cost_table(out: str | Path, preset: BenchPreset) -> dict[str, Path]:
         share = ", ".join(f"{k} {100 * v:.0f} %" for k, v in r.get("share_of", {}).items()) or ""
         lines.append(f"| {r['scheme']} | {r['keypoints']} | {r['keypoints_s']:.0f} | {r['train_s']:.0f} | "
                      f"{r['eval_s']:.0f} | {r['total_s']:.0f} | {share} |")
-    md = out / "selection_cost.md"
-    md.write_text("\n".join(lines) + "\n")
+    md = write_text_atomic(out / "selection_cost.md", "\n".join(lines) + "\n")
     return {"selection_cost.json": write_json(out / "selection_cost.json", rows), "selection_cost.md": md}

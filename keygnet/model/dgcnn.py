@@ -223,9 +223,9 @@ class DGCNNConfig:
     knn_first: str = "xyz"  # "xyz": first graph on coordinates; "all": on every input channel (official code)
     slope: float = 0.2
     # recompute the EdgeConv and per-point layers in the backward (activation checkpointing) instead of keeping
-    # their intermediates: the saved activations of the paper step at B 32 fall from 1.43 to 0.27 GB, for about one
-    # more forward pass of those layers (docs/performance.md); layer or no norm only (BatchNorm's running statistics
-    # would be updated twice)
+    # their intermediates: the paper step's B 32 peak falls from 2.80 to 1.91 GB, for one more forward pass of those
+    # layers, 1.40x the step (docs/performance.md); layer or no norm only (BatchNorm's running statistics would be
+    # updated twice)
     recompute: bool = False
 
     def __post_init__(self) -> None:
