@@ -53,6 +53,35 @@ def test_select_with_the_oracle_writes_bank_candidates(bank_inputs, capsys):
     assert sel.vote_type == "offset" and doc["params"]["fixed_columns"] == 1  # the centre, as PVN3D votes it
 
 
+def test_select_holds_out_segments_and_keeps_a_baseline_it_does_not_beat(bank_inputs, capsys):
+    base, ds = bank_inputs
+    out = base / "sel_hold.json"
+    rc = main(["select", "--segments", str(base / "val.npz"), "--keypoints", str(base / "bank.json"), "--oracle",
+               "--scheme", "offset", "--noise-mm", "1", "--noise-per-100mm", "10", "--num-keypoints", "8",
+               "--baseline", "box_x1", "--holdout", "0.3", "--beam", "1", "--init-pool", "4", "--out", str(out),
+               "--no-progress"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "| kept |" in printed
+    p = json.loads(out.read_text())["params"]
+    assert p["holdout"] == 0.3
+    for o in ("1", "2"):
+        hv = p["holdout_values"][o]
+        assert set(hv) == {"search", "box_x1"}
+        # the kept subset is the better one on the held-out segments; on a tie, the baseline
+        assert p["kept"][o] == ("search" if hv["search"] < hv["box_x1"] else "box_x1")
+        if p["kept"][o] == "box_x1":
+            assert p["families"][o] == ["box_x1"] * 8
+        assert f"| {p['kept'][o]} |" in printed
+    # a family of another size is refused, naming the ones that fit
+    rc = main(["select", "--segments", str(base / "val.npz"), "--keypoints", str(base / "bank.json"), "--oracle",
+               "--scheme", "offset", "--num-keypoints", "4", "--baseline", "box_x1", "--out", str(base / "x.json"),
+               "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--baseline 'box_x1' has 8 candidates" in err and "fps" in err
+    assert not (base / "x.json").exists()
+
+
 def test_select_with_a_network_trained_on_the_bank(bank_inputs, capsys):
     base, ds = bank_inputs
     run = base / "bankrun"

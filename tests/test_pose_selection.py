@@ -16,8 +16,8 @@ from keygnet.metrics.errors import add, adi
 from keygnet.pose.oracle import OracleConfig, OracleVotes
 from keygnet.pose.pipeline import PipelineConfig
 from keygnet.pose.schemes import get_scheme
-from keygnet.pose.selection import (SelectConfig, _fit, _object_data, add_s_errors, objective_value,
-                                    select_subsets, subset_errors, vote_bank)
+from keygnet.pose.selection import (SelectConfig, _fit, _object_data, _rows, add_s_errors, holdout_rows,
+                                    objective_value, select_subsets, selection_params, subset_errors, vote_bank)
 from keygnet.pose.vote_targets import gt_keypoints_camera, model_centres, scheme_keypoints
 
 
@@ -139,3 +139,77 @@ def test_checks(lmo_bank):
         select_subsets(bv, pts, {o: 1.0 for o in seg.object_ids}, {}, SelectConfig(num_keypoints=99))
     with pytest.raises(ConfigError, match="no voted segments"):
         select_subsets(bv, pts, {o: 1.0 for o in seg.object_ids}, {}, SelectConfig(num_keypoints=3), obj_ids=[999])
+
+
+def test_holdout_rows_partition_deterministically():
+    a, b = holdout_rows(20, 0.3, 0, 5)
+    assert len(b) == 6 and len(a) == 14 and sorted({*a, *b}) == list(range(20))
+    assert np.all(np.diff(a) > 0) and np.all(np.diff(b) > 0)
+    a2, b2 = holdout_rows(20, 0.3, 0, 5)
+    assert np.array_equal(a, a2) and np.array_equal(b, b2)
+    assert not np.array_equal(b, holdout_rows(20, 0.3, 1, 5)[1])  # another seed, another split
+    assert not np.array_equal(b, holdout_rows(20, 0.3, 0, 6)[1])  # and per object
+    assert len(holdout_rows(5, 0.01, 0, 1)[1]) == 1  # at least one held out
+    a0, b0 = holdout_rows(7, 0.0, 0, 1)
+    assert np.array_equal(a0, np.arange(7)) and len(b0) == 0
+    with pytest.raises(ConfigError, match="object 3 has 1 validation"):
+        holdout_rows(1, 0.5, 0, 3)
+    with pytest.raises(ConfigError, match="holdout"):
+        SelectConfig(holdout=1.0)
+    with pytest.raises(ConfigError, match="holdout"):
+        SelectConfig(holdout=-0.1)
+
+
+def test_baselines_start_the_swaps_and_win_the_holdout_unless_beaten(lmo_bank):
+    ds, seg, bank, pts = lmo_bank
+    bv = _voted(lmo_bank)
+    M = len(bank.families)
+    objs = [int(o) for o in seg.object_ids]
+    dia = {o: ds.models_info[o].diameter for o in objs}
+    far = [int(i) for i in bank.indices("shell_1.5")]
+    near = [int(i) for i in bank.indices("fps")[:3]]
+    cfg = SelectConfig(num_keypoints=3, beam=1, init_pool=4, swap_passes=0, seed=2)
+    plain = select_subsets(bv, pts, dia, {}, cfg)
+    # without a holdout, the result is never worse than a baseline on the searched segments
+    with_base = select_subsets(bv, pts, dia, {}, cfg, baselines={"far": far, "near": near})
+    for o in objs:
+        d = _object_data(bv, o, pts[o], dia[o], False)
+        for b in (far, near):
+            assert with_base[o].value <= objective_value("offset", d, np.array([*b, M]), cfg) + 1e-12
+        assert with_base[o].value <= plain[o].value + 1e-12 and with_base[o].kept == "search"
+    # with a holdout: the kept subset is the contender with the best held-out value, a baseline on a tie
+    hcfg = SelectConfig(num_keypoints=3, beam=1, init_pool=4, swap_passes=1, holdout=0.4, seed=2)
+    sel = select_subsets(bv, pts, dia, {}, hcfg, baselines={"far": far, "near": near})
+    for o in objs:
+        hv = sel[o].holdout_values
+        assert set(hv) == {"search", "far", "near"}
+        assert sel[o].holdout_value == min(hv.values())
+        assert sel[o].kept == min(["far", "near", "search"], key=lambda k: (hv[k], ["far", "near", "search"].index(k)))
+        if sel[o].kept != "search":
+            assert sel[o].indices.tolist() == sorted({"far": far, "near": near}[sel[o].kept])
+        # the held-out value is the objective on exactly the held-out rows
+        d_all = _object_data(bv, o, pts[o], dia[o], False)
+        _, held = holdout_rows(len(d_all.R), 0.4, 2, o)
+        ref = objective_value("offset", _rows(d_all, held), np.array([*sel[o].indices, M]), hcfg)
+        assert sel[o].holdout_value == pytest.approx(ref, abs=1e-12)
+    # a baseline equal to the search's own result is kept on the tie
+    own = {o: sel[o].indices.tolist() for o in objs if sel[o].kept == "search"}
+    assert own  # this data has objects where the search's subset wins, and ones where a baseline does
+    for o, idx in own.items():
+        again = select_subsets(bv, pts, dia, {}, hcfg, obj_ids=[o], baselines={"same": idx})
+        assert again[o].kept == "same" and again[o].indices.tolist() == idx
+    rec = selection_params(bank.families, sel, hcfg)
+    assert rec["holdout"] == 0.4 and set(rec["kept"]) == {str(o) for o in objs}
+    assert rec["holdout_values"][str(objs[0])] == dict(sel[objs[0]].holdout_values)
+    assert "holdout_values" not in selection_params(bank.families, plain, cfg)
+
+
+def test_baselines_are_checked(lmo_bank):
+    ds, seg, bank, pts = lmo_bank
+    bv = _voted(lmo_bank)
+    M = len(bank.families)
+    dia = {o: 1.0 for o in seg.object_ids}
+    cfg = SelectConfig(num_keypoints=3, beam=1, init_pool=4)
+    for bad in ([0, 1], [0, 1, 1], [0, 1, M]):  # wrong count, repeated, a fixed column (the centre)
+        with pytest.raises(ConfigError, match="baseline 'b' must be 3 distinct"):
+            select_subsets(bv, pts, dia, {}, cfg, baselines={"b": bad})

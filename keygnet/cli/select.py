@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 from .pose import add_oracle_noise_flags, oracle_config_of
 
@@ -55,6 +55,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--swap-passes", type=int, default=2, help="passes of single swaps after the search (default 2)")
     q.add_argument("--init-pool", type=int, default=12,
                    help="starting triples are drawn from the candidates with the smallest keypoint errors (default 12)")
+    q.add_argument("--holdout", type=float, default=0.0,
+                   help="share of each object's segments kept out of the search, on which the search's subset must "
+                        "beat every --baseline or the best baseline is kept (0: none, default; e.g. 0.3)")
+    q.add_argument("--baseline", nargs="*", default=[], metavar="FAMILY",
+                   help="bank families of --num-keypoints candidates (e.g. a set appended with `keygnet bank --extra "
+                        "NAME=KP.json`) offered as swap starts and, with --holdout, kept when the search does not "
+                        "beat them on the held-out segments")
     q.add_argument("--model-points", type=int, default=1000, help="eval-model vertices for ADD(S) (default 1000)")
     q.add_argument("--out", type=Path, required=True, help="output keypoint file (.json)")
     q.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -197,12 +204,14 @@ def run_select(args: argparse.Namespace) -> int:
 
     check_writable(args.out)
     check_number("", "--model-points", args.model_points, 3, integer=True)
+    check_number("", "--holdout", args.holdout, 0.0, 1.0, hi_open=True)
     cfg = SelectConfig(num_keypoints=args.num_keypoints, objective=args.objective, beam=args.beam,
-                       swap_passes=args.swap_passes, init_pool=args.init_pool, seed=args.seed)
+                       swap_passes=args.swap_passes, init_pool=args.init_pool, holdout=args.holdout, seed=args.seed)
     inp = _bank_inputs(args)
     seg, ds, bank, objs, source, scheme, kps = inp[:7]
     M = len(bank.families)
     K = len(kps[objs[0]])
+    baselines = _baselines(bank.families, args.baseline, cfg.num_keypoints, args.keypoints)
     voted = vote_bank(seg, {o: kps[o] for o in objs}, source, PipelineConfig(scheme=scheme),
                       model_points=tiebreak_model_points(ds, objs, seed=args.seed)
                       if get_scheme(scheme).uses_model_points else None,
@@ -210,7 +219,8 @@ def run_select(args: argparse.Namespace) -> int:
     pts = tiebreak_model_points(ds, objs, args.model_points, args.seed)
     info = ds.models_info
     chosen = select_subsets(voted, pts, {o: float(info[o].diameter) for o in objs},
-                            {o: bool(info[o].is_symmetric) for o in objs}, cfg, progress=not args.no_progress)
+                            {o: bool(info[o].is_symmetric) for o in objs}, cfg, progress=not args.no_progress,
+                            baselines=baselines)
     sch = get_scheme(scheme)
     out = KeypointSet({o: bank.keypoints[o][chosen[o].indices] for o in objs}, "select", sch.vote_type, args.seed,
                       str(ds.root),
@@ -218,18 +228,38 @@ def run_select(args: argparse.Namespace) -> int:
                        "segments": str(args.segments), **selection_params(bank.families, chosen, cfg)})
     save_keypoints(args.out, out)
     label = {"add_s": "ADD(S) recall", "add_s_auc": "ADD(S) AUC", "kp_err": "keypoint error"}[cfg.objective]
-    print(f"| object | segments | {label} | start | chosen families |")
-    print("|---|---:|---:|---:|---|")
+    print(f"| object | segments | {label} | start | kept | chosen families |")
+    print("|---|---:|---:|---:|---|---|")
     for o in objs:
         v, s0 = chosen[o].value, chosen[o].start_value
         show = (lambda x: f"{x:.2f}") if cfg.objective == "kp_err" else (lambda x: f"{-x:.3f}")
         fams: dict[str, int] = {}
         for i in chosen[o].indices:
             fams[bank.families[i]] = fams.get(bank.families[i], 0) + 1
-        print(f"| {o} | {int(np.sum(seg.obj_ids == o))} | {show(v)} | {show(s0)} | "
+        print(f"| {o} | {int(np.sum(seg.obj_ids == o))} | {show(v)} | {show(s0)} | {chosen[o].kept} | "
               + ", ".join(f"{k} {n}" for k, n in fams.items()) + " |")
     print(f"wrote {args.out}")
     return 0
+
+
+def _baselines(families: Sequence[str], names: Sequence[str], n: int, bank_path: Path) -> dict[str, list[int]]:
+    """{name: candidate indices} of the --baseline families; each must be a family of exactly n candidates."""
+    from ..errors import ConfigError
+
+    counts: dict[str, int] = {}
+    for f in families:
+        counts[f] = counts.get(f, 0) + 1
+    fits = sorted(f for f, c in counts.items() if c == n)
+    out: dict[str, list[int]] = {}
+    for name in names:
+        if name in out:
+            raise ConfigError(f"--baseline: {name!r} is given twice")
+        if counts.get(name, 0) != n:
+            what = "is not a family of" if name not in counts else f"has {counts[name]} candidates in"
+            raise ConfigError(f"--baseline {name!r} {what} the bank {bank_path}; families of --num-keypoints {n}: "
+                              + (", ".join(fits) or "none"))
+        out[name] = [i for i, f in enumerate(families) if f == name]
+    return out
 
 
 def run_error_model(args: argparse.Namespace) -> int:

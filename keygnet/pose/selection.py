@@ -8,6 +8,12 @@ error, then a beam search that adds one candidate at a time up to `num_keypoints
 member while the objective improves. Ties are broken by a seeded order, so the same seed gives the same subsets.
 (Radial's mirror tie-break sees the whole bank when it votes, so radial subsets are scored slightly optimistically.)
 
+Baselines (named whole subsets of the bank, e.g. the heuristic and learned sets appended to it) compete with the
+beam's best as the start of the swap passes. With `holdout` > 0, a seeded share of each object's segments is kept
+out of the search, and the subset returned is the best on those held-out segments among the search's result and the
+baselines (a baseline on ties): a selection that does not carry over to unseen segments falls back to the best
+known set instead of overfitting the search's segments.
+
 Objectives (lower is better; `objective_value`):
 - add_s: the ADD(S) recall at 0.1 diameter (ADI for symmetric objects), negated; ties broken by the mean ADD(S)
   error in diameters, clipped at 1.
@@ -32,7 +38,9 @@ OBJECTIVES: tuple[str, ...] = ("add_s", "add_s_auc", "kp_err")
 @dataclass(frozen=True)
 class SelectConfig:
     """The search: subset size (the fixed columns, e.g. the centre, come on top), objective, beam width, swap passes,
-    the size of the pool whose triples are tried as starts, the ADD(S) threshold (diameters) and the seed."""
+    the size of the pool whose triples are tried as starts, the ADD(S) threshold (diameters), the share of each
+    object's segments held out to confirm the choice against the baselines (0: none; see the module docstring) and
+    the seed."""
 
     num_keypoints: int = 8
     objective: str = "add_s"
@@ -40,6 +48,7 @@ class SelectConfig:
     swap_passes: int = 2
     init_pool: int = 12
     threshold: float = 0.1
+    holdout: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -51,6 +60,7 @@ class SelectConfig:
         check_number("SelectConfig", "swap_passes", self.swap_passes, 0, 100, integer=True)
         check_number("SelectConfig", "init_pool", self.init_pool, 3, 1024, integer=True)
         check_number("SelectConfig", "threshold", self.threshold, 0.0, 10.0, lo_open=True)
+        check_number("SelectConfig", "holdout", self.holdout, 0.0, 1.0, hi_open=True)
         check_number("SelectConfig", "seed", self.seed, 0, integer=True)
 
 
@@ -79,13 +89,18 @@ class BankVoted(NamedTuple):
 
 
 class Selection(NamedTuple):
-    """One object's chosen subset: candidate indices (ascending, fixed columns excluded), its objective value, the
-    objective of the best start, and the number of subsets scored."""
+    """One object's chosen subset: candidate indices (ascending, fixed columns excluded), its objective value on the
+    search's segments, the objective of the best start, the number of subsets scored, which contender was kept
+    ("search", or a baseline's name), and with a holdout the objective on the held-out segments of the chosen
+    subset and of every contender ({"search": v, baseline: v, ...}; NaN / empty without one)."""
 
     indices: np.ndarray
     value: float
     start_value: float
     evaluated: int
+    kept: str = "search"
+    holdout_value: float = float("nan")
+    holdout_values: Mapping[str, float] | None = None
 
 
 def vote_bank(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], source: Any, config: Any = None,
@@ -130,6 +145,25 @@ def _object_data(bank: BankVoted, obj_id: int, model_points: np.ndarray, diamete
     return _ObjectData(bank.voted[sel], bank.errors[sel], bank.model_keypoints[int(obj_id)], bank.K[sel], bank.R[sel],
                        bank.t[sel], ModelPoints(np.asarray(model_points, np.float64)), bool(symmetric),
                        float(diameter))
+
+
+def _rows(d: _ObjectData, rows: np.ndarray) -> _ObjectData:
+    """The same object's data on a subset of its segments (rows into the object's own segment order)."""
+    return d._replace(voted=d.voted[rows], errors=d.errors[rows], K=d.K[rows], R=d.R[rows], t=d.t[rows])
+
+
+def holdout_rows(n_segments: int, holdout: float, seed: int, obj_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """(search rows, held-out rows) of one object's n_segments segments: round(holdout * n) of them, at least one,
+    held out by a permutation seeded with (seed, obj_id); both ascending. holdout 0: all rows searched, none held
+    out. A holdout that leaves either part empty is an error naming the object."""
+    if holdout <= 0.0:
+        return np.arange(n_segments), np.zeros(0, np.int64)
+    n_hold = max(1, int(round(holdout * n_segments)))
+    if n_hold >= n_segments:
+        raise ConfigError(f"SelectConfig.holdout = {holdout}: object {obj_id} has {n_segments} validation "
+                          f"segment(s), too few to hold any out and search the rest")
+    perm = np.random.default_rng([int(seed), int(obj_id), 1]).permutation(n_segments)
+    return np.sort(perm[n_hold:]), np.sort(perm[:n_hold])
 
 
 def _fit(scheme: str, d: _ObjectData, cols: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -202,10 +236,13 @@ def objective_value(scheme: str, d: _ObjectData, cols: np.ndarray, config: Selec
 
 def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diameters: Mapping[int, float],
                    symmetric: Mapping[int, bool], config: SelectConfig = SelectConfig(),
-                   obj_ids: Sequence[int] | None = None, progress: bool = False) -> dict[int, Selection]:
+                   obj_ids: Sequence[int] | None = None, progress: bool = False,
+                   baselines: Mapping[str, Sequence[int]] | None = None) -> dict[int, Selection]:
     """Per object, the `config.num_keypoints` candidates (the non-fixed columns) whose subset with the fixed columns
     minimises the objective on that object's voted segments. model_points {obj_id: (V, 3) mm} (eval-model samples),
-    diameters {obj_id: mm}, symmetric {obj_id: ADI is used}."""
+    diameters {obj_id: mm}, symmetric {obj_id: ADI is used}; baselines {name: num_keypoints candidate indices}, the
+    same for every object (the bank's family order is), offered as swap starts and, with config.holdout, kept where
+    the search's subset is not better on the held-out segments."""
     from tqdm import tqdm
 
     objs = sorted({int(o) for o in bank.obj_ids} if obj_ids is None else {int(o) for o in obj_ids})
@@ -215,21 +252,30 @@ def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diam
     n = int(config.num_keypoints)
     if n > len(free):
         raise ConfigError(f"SelectConfig.num_keypoints = {n}: the bank has {len(free)} candidates")
+    base: dict[str, tuple[int, ...]] = {}
+    for name, cols in (baselines or {}).items():
+        key = tuple(sorted(int(c) for c in cols))
+        if len(set(key)) != n or not set(key) <= {int(c) for c in free}:
+            raise ConfigError(f"select_subsets: baseline {name!r} must be {n} distinct candidates of the bank (not "
+                              f"its fixed columns); got {list(cols)}")
+        base[str(name)] = key
     out: dict[int, Selection] = {}
     for o in tqdm(objs, desc="selecting keypoints", unit="obj", disable=not progress):
         if not np.any(bank.obj_ids == o):
             raise ConfigError(f"select_subsets: object {o} has no voted segments")
-        d = _object_data(bank, o, model_points[o], diameters[o], bool(symmetric.get(o, False)))
+        d_all = _object_data(bank, o, model_points[o], diameters[o], bool(symmetric.get(o, False)))
+        search_rows, held_rows = holdout_rows(len(d_all.R), config.holdout, config.seed, o)
+        d = _rows(d_all, search_rows)
         rng = np.random.default_rng([config.seed, o])
         order = free[rng.permutation(len(free))]  # the seeded order in which equal candidates are met
         cache: dict[tuple[int, ...], float] = {}
 
-        def score(members: Sequence[int]) -> float:
+        def score(members: Sequence[int], data: _ObjectData = d, memo: dict = cache) -> float:
             key = tuple(sorted(int(m) for m in members))
-            if key not in cache:
-                cache[key] = objective_value(bank.scheme, d, np.concatenate([np.asarray(key, np.int64), fixed]),
-                                             config)
-            return cache[key]
+            if key not in memo:
+                memo[key] = objective_value(bank.scheme, data, np.concatenate([np.asarray(key, np.int64), fixed]),
+                                            config)
+            return memo[key]
 
         kp_cfg = SelectConfig(num_keypoints=1, objective="kp_err", seed=config.seed)
         singles = sorted(order, key=lambda c: objective_value(bank.scheme, d, np.array([c]), kp_cfg))
@@ -248,6 +294,9 @@ def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diam
                         nxt[key] = score(key)
             beam = sorted(nxt, key=lambda k: (nxt[k], k))[:config.beam]
         best = tuple(beam[0])
+        for key in base.values():  # a baseline better on the search's segments starts the swaps instead
+            if score(key) < score(best) - 1e-12:
+                best = key
         for _ in range(config.swap_passes):
             improved = False
             for i in range(len(best)):
@@ -260,18 +309,35 @@ def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diam
                         break
             if not improved:
                 break
-        out[o] = Selection(np.asarray(sorted(best), np.int64), score(best), start_value, len(cache))
+        kept, held_value, held_values = "search", float("nan"), None
+        if len(held_rows):
+            d_held, memo_held = _rows(d_all, held_rows), {}
+            held_values = {"search": score(best, d_held, memo_held)}
+            held_values.update({name: score(key, d_held, memo_held) for name, key in base.items()})
+            held_value = held_values["search"]
+            contenders = [*base, "search"]  # on equal held-out values a baseline is kept: no change without evidence
+            kept = min(contenders, key=lambda k: (held_values[k], contenders.index(k)))
+            best, held_value = base.get(kept, best), held_values[kept]
+        out[o] = Selection(np.asarray(sorted(best), np.int64), score(best), start_value, len(cache), kept,
+                           held_value, held_values)
     return out
 
 
 def selection_params(families: Sequence[str], chosen: Mapping[int, Selection], config: SelectConfig
                      ) -> dict[str, Any]:
     """The record of a selection for a keypoint file's params: the search settings and, per object, the chosen bank
-    indices, their families, the objective's value and the best start's value."""
+    indices, their families, the objective's value, the best start's value, which contender was kept ("search" or a
+    baseline's name) and, with a holdout, every contender's objective on the held-out segments."""
     objs = sorted(int(o) for o in chosen)
-    return {"objective": config.objective, "num_keypoints": config.num_keypoints, "beam": config.beam,
-            "swap_passes": config.swap_passes, "init_pool": config.init_pool, "threshold": config.threshold,
-            "indices": {str(o): chosen[o].indices.tolist() for o in objs},
-            "families": {str(o): [families[i] for i in chosen[o].indices] for o in objs},
-            "value": {str(o): chosen[o].value for o in objs},
-            "start_value": {str(o): chosen[o].start_value for o in objs}}
+    out: dict[str, Any] = {
+        "objective": config.objective, "num_keypoints": config.num_keypoints, "beam": config.beam,
+        "swap_passes": config.swap_passes, "init_pool": config.init_pool, "threshold": config.threshold,
+        "holdout": config.holdout,
+        "indices": {str(o): chosen[o].indices.tolist() for o in objs},
+        "families": {str(o): [families[i] for i in chosen[o].indices] for o in objs},
+        "value": {str(o): chosen[o].value for o in objs},
+        "start_value": {str(o): chosen[o].start_value for o in objs},
+        "kept": {str(o): chosen[o].kept for o in objs}}
+    if config.holdout > 0:
+        out["holdout_values"] = {str(o): dict(chosen[o].holdout_values or {}) for o in objs}
+    return out
