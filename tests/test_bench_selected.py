@@ -147,6 +147,51 @@ def test_schemes_select_in_parallel_processes_as_in_one(selected_run, tiny_run, 
     assert (RunLayout(par).bank_dir("vector", 0) / "regressor.pt").is_file()
 
 
+@pytest.mark.slow
+def test_baseline_sets_join_the_bank_and_are_kept_unless_beaten_on_the_held_out_segments(selected_run, tiny_run,
+                                                                                         tmp_path):
+    from keygnet.bench.selected import baseline_family, selected_sets
+    from keygnet.bop.dataset import BopDataset
+    from keygnet.keypoints.io import load_keypoints
+    from keygnet.pose.regressor import dataset_scale
+
+    out, _ = selected_run
+    run = tmp_path / "guarded"
+    _copy_data(tiny_run, run)
+    preset = _preset().with_overrides(select={"beam": 2, "holdout": 0.3}, select_baselines=("heuristic",),
+                                      val_fraction=0.5)
+    data = prepare_data(run, preset.data, progress=False)
+    ds = BopDataset(data.root)
+    objs = sorted(int(o) for o in data.train.object_ids)
+    trn, val = data.train.split(preset.val_fraction, preset.data.seed)
+    scale = dataset_scale(ds.models_info, objs)
+    fps = dict(load_keypoints(run / "keypoints" / "offset_fps.json").keypoints)
+    # a bank network trained on the bank without the baseline's family is refused, not reused
+    shutil.copytree(RunLayout(out).bank_dir("offset", 0), RunLayout(run).bank_dir("offset", 0))
+    with pytest.raises(ConfigError, match="trained on another bank"):
+        selected_sets(run, ds, trn, val, preset, objs, scale, progress=False, sets={("offset", "heuristic"): fps})
+    shutil.rmtree(RunLayout(run).bank_dir("offset", 0))
+    # a holdout that leaves an object nothing to search is refused before the bank network is trained
+    few = preset.with_overrides(val_fraction=0.2)
+    ftrn, fval = data.train.split(few.val_fraction, few.data.seed)
+    with pytest.raises(ConfigError, match="too few to hold any out"):
+        selected_sets(run, ds, ftrn, fval, few, objs, scale, progress=False, sets={("offset", "heuristic"): fps})
+    assert not RunLayout(run).bank_dir("offset", 0).exists()
+    with pytest.raises(ConfigError, match="baseline sets \\['heuristic'\\] were not given"):
+        selected_sets(run, ds, trn, val, preset, objs, scale, progress=False, sets={})
+    sel = selected_sets(run, ds, trn, val, preset, objs, scale, progress=False, sets={("offset", "heuristic"): fps})
+    p = load_keypoints(run / "keypoints" / "offset_selected.json").params
+    fam = baseline_family("heuristic")
+    assert p["baselines"] == [fam] and p["holdout"] == 0.3 and p["bank_size"] == 64 + 8
+    for o in objs:
+        hv = p["holdout_values"][str(o)]
+        assert set(hv) == {"search", fam}
+        assert p["kept"][str(o)] == (fam if hv[fam] <= hv["search"] else "search")
+        if p["kept"][str(o)] == fam:  # the heuristic's own keypoints, from the bank's appended family
+            assert p["families"][str(o)] == [fam] * 8
+            np.testing.assert_allclose(sel[("offset", "selected")][o], fps[o], atol=1e-9)
+
+
 def test_preset_fields_of_the_selection_are_checked():
     assert not uses_selected(get_preset("small")) and uses_selected(get_preset("select"))
     assert "selected" not in get_preset("small").oracle_sets
@@ -162,6 +207,16 @@ def test_preset_fields_of_the_selection_are_checked():
         get_preset("small").with_overrides(bank={"per_shell": -1})
     with pytest.raises(ConfigError, match="BenchPreset.bank"):
         get_preset("small").with_overrides(bank={"nope": 1})
+    for bad in (("selected",), ("nope",), ("heuristic", "heuristic")):
+        with pytest.raises(ConfigError, match="BenchPreset.select_baselines"):
+            get_preset("small").with_overrides(select_baselines=bad)
+    guarded = get_preset("select-guarded")
+    assert guarded.select == {"holdout": 0.3} and guarded.select_baselines == ("heuristic", "keygnet")
+    # the baselines are made when the selected set is (and only then)
+    assert {"heuristic", "keygnet"} <= set(get_preset("select").with_overrides(
+        net_sets=("selected",), oracle_sets=("selected",), select_baselines=("heuristic", "keygnet")).used_kinds)
+    assert "keygnet" not in get_preset("small").with_overrides(
+        net_sets=("heuristic",), oracle_sets=("heuristic",), confirm=(), select_baselines=("keygnet",)).used_kinds
 
 
 def test_a_run_recorded_before_the_selection_fields_resumes_only_with_their_defaults(tmp_path):

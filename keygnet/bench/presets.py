@@ -62,6 +62,10 @@ class BenchPreset:
     # seed, votes the bank on the validation segments; the subset per object is chosen there.
     bank: dict[str, Any] = field(default_factory=dict)
     select: dict[str, Any] = field(default_factory=dict)
+    # kinds whose sets (of the scheme's size) join the bank as families "set:<kind>" and compete with the search as
+    # its baselines (keygnet.pose.selection: swap starts; with select["holdout"], kept unless the search beats them on
+    # the held-out validation segments)
+    select_baselines: tuple[str, ...] = ()
     # vote regressor (keygnet.pose.regressor.RegressorConfig fields); `epochs` passes over each network's own data
     regressor: dict[str, Any] = field(default_factory=dict)
     # a refiner network per vote network (keygnet.pose.iterative): RegressorConfig overrides over `regressor` (frame
@@ -97,6 +101,10 @@ class BenchPreset:
             if bad:
                 raise ConfigError(f"BenchPreset.{name}: unknown keypoint-set kinds {bad}; expected some of "
                                   f"{', '.join(SET_KINDS)}")
+        bad = [k for k in self.select_baselines if k not in SET_KINDS or k == "selected"]
+        if bad or len(set(self.select_baselines)) != len(self.select_baselines):
+            raise ConfigError(f"BenchPreset.select_baselines: distinct kinds of {', '.join(SET_KINDS[:-1])}; got "
+                              f"{list(self.select_baselines)!r}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ConfigError(f"BenchPreset.seeds must be distinct training seeds, at least one; got {self.seeds!r}")
         for s in self.seeds:
@@ -124,6 +132,7 @@ class BenchPreset:
                 raise ConfigError(f"BenchPreset.confirm: (scheme, mode) pairs with mode in {MODES}; got {pair!r}")
         object.__setattr__(self, "seeds", tuple(int(s) for s in self.seeds))
         object.__setattr__(self, "confirm", tuple((str(a), str(b)) for a, b in self.confirm))
+        object.__setattr__(self, "select_baselines", tuple(str(k) for k in self.select_baselines))
 
     def refiner_iterations_of(self, scheme: str) -> int:
         """The refiner passes of a scheme's units: its entry in `refiner_iterations_by_scheme`, else
@@ -139,6 +148,8 @@ class BenchPreset:
         """The keypoint-set kinds the run makes (SET_KINDS order): the oracle's, the networks', and the confirming
         networks' when the preset confirms anything."""
         used = {*self.oracle_sets, *self.net_sets, *(self.confirm_sets if self.confirm else ())}
+        if "selected" in used:  # the selection's baselines are made before it
+            used |= set(self.select_baselines)
         return tuple(k for k in SET_KINDS if k in used)
 
     def regressor_config(self, scheme: str, mode: str, k: int, scale: float, seed: int,
@@ -225,6 +236,10 @@ PRESETS["verdict"] = replace(PRESETS["small"], name="verdict", seeds=(0, 1, 2),
 PRESETS["select"] = replace(PRESETS["small"], name="select", net_sets=("heuristic", "keygnet", "selected"),
                             oracle_sets=("heuristic", "keygnet", "selected"), paired=False, seeds=(0, 1, 2),
                             confirm=())
+# the same with the heuristic and KeyGNet sets in the bank as baselines and 30 % of each object's validation segments
+# held out: the search's subset is kept only where it beats both there (keygnet.pose.selection)
+PRESETS["select-guarded"] = replace(PRESETS["select"], name="select-guarded", select={"holdout": 0.3},
+                                    select_baselines=("heuristic", "keygnet"))
 
 
 def get_preset(name: str, seed: int | None = None, schemes: tuple[str, ...] | None = None,

@@ -407,7 +407,7 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     centres = model_centres(ds.models_info)
     seed = preset.data.seed
     sets.update(selected_sets(out, ds, trn, val, preset, obj_ids, scale, progress=progress, timings=timings,
-                              workers=workers if group is None else 1))
+                              workers=workers if group is None else 1, sets=sets))
     mp = tiebreak_model_points(ds, obj_ids, preset.model_points, seed)
     tds = ds if data.test_root is None else BopDataset(data.test_dataset_root)
     tests: list[tuple[str, Any, str, SegmentSet, Any]] = [("synth", tds, "test", data.test, mp)]

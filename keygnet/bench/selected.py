@@ -3,11 +3,14 @@
 Per scheme, once per run (before any unit, so that every (scheme, mode, seed) group sees the same set):
 
 1. the bank (keygnet.keypoints.bank, `BenchPreset.bank` over the default BankConfig, the data seed): FPS on the
-   surface, shells about the box centre, the box corners x1 and x2, and the anchor's centre where it votes for one;
+   surface, shells about the box centre, the box corners x1 and x2, the sets of `BenchPreset.select_baselines`
+   (families "set:<kind>", e.g. set:heuristic), and the anchor's centre where it votes for one;
 2. one MIMO vote network on the bank: the preset's regressor, the data seed as training seed, the run's training
    split (DIR/nets/bank__<scheme>__mimo__t<seed>/, checkpointed and resumed like every network of the run);
 3. the bank voted once on the validation split (the first network, no refiner), and per object the
-   `num_keypoints`-subset chosen by keygnet.pose.selection (`BenchPreset.select`; objective add_s by default).
+   `num_keypoints`-subset chosen by keygnet.pose.selection (`BenchPreset.select`; objective add_s by default), with
+   the baseline sets as its baselines (with `select["holdout"]`, one of them is kept per object unless the search's
+   subset beats it on the held-out validation segments).
 
 The chosen set is written to DIR/keypoints/<scheme>_selected.json (params: the bank's families, the chosen indices,
 the objective's values, the bank network, the seconds of its training, of the voting and of the search) and is then
@@ -39,15 +42,22 @@ def uses_selected(preset: BenchPreset) -> bool:
     return KIND in preset.used_kinds
 
 
+def baseline_family(kind: str) -> str:
+    """The bank family name of a `BenchPreset.select_baselines` kind's set ("set:heuristic", ...)."""
+    return f"set:{kind}"
+
+
 def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, preset: BenchPreset, scheme: str,
-                     obj_ids: list[int], scale: float, progress: bool = True) -> KeypointSet:
+                     obj_ids: list[int], scale: float, progress: bool = True,
+                     baselines: Mapping[str, Mapping[int, np.ndarray]] | None = None) -> KeypointSet:
     """Train (or resume) the scheme's bank network on `trn`, vote the bank on `val` and choose each object's subset;
-    returns the chosen set as a KeypointSet (the anchor's centre not included; params record how it was chosen)."""
+    returns the chosen set as a KeypointSet (the anchor's centre not included; params record how it was chosen).
+    baselines: {kind: {obj_id: (N, 3) mm}}, the scheme's sets of `preset.select_baselines` (appended to the bank)."""
     from ..keypoints.bank import BankConfig, build_bank
     from ..pose.pipeline import PipelineConfig, tiebreak_model_points
     from ..pose.regressor import VoteRegressor, train_regressor
     from ..pose.schemes import get_scheme
-    from ..pose.selection import SelectConfig, select_subsets, selection_params, vote_bank
+    from ..pose.selection import SelectConfig, holdout_rows, select_subsets, selection_params, vote_bank
     from ..pose.vote_targets import model_centres, scheme_keypoints
 
     seed = preset.data.seed
@@ -59,7 +69,14 @@ def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet,
     if missing:  # an object without validation segments cannot be chosen for
         raise ConfigError(f"the selected set of {scheme!r}: objects {missing} have no validation segments; use more "
                           f"data or a larger val_fraction")
-    bank = build_bank(ds, obj_ids, bank_cfg)
+    for o in objs:  # a holdout too large for an object's validation segments, before the costly part
+        holdout_rows(int(np.sum(val.obj_ids == o)), sel_cfg.holdout, seed, o)
+    baselines = dict(baselines or {})
+    missing = sorted(set(preset.select_baselines) - set(baselines))
+    if missing:
+        raise ConfigError(f"the selected set of {scheme!r}: the baseline sets {missing} were not given")
+    extra = {baseline_family(k): baselines[k] for k in preset.select_baselines}
+    bank = build_bank(ds, obj_ids, bank_cfg, extra)
     M = len(bank.families)
     kps = scheme_keypoints(bank.keypoints, model_centres(ds.models_info), scheme)
     K = len(kps[obj_ids[0]])
@@ -67,6 +84,11 @@ def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet,
     if (run_dir / "regressor.pt").is_file() and (run_dir / "history.json").is_file():
         reg = VoteRegressor.load(run_dir / "regressor.pt", device=preset.device)
         history = read_json(run_dir / "history.json")
+        for o in obj_ids:  # the network must be the one trained on this bank
+            have = np.asarray(reg.keypoints.get(o, np.zeros((0, 3))), np.float64)
+            if have.shape != kps[o].shape or not np.allclose(have, kps[o], atol=1e-6):
+                raise ConfigError(f"{run_dir}: this bank network was trained on another bank (object {o}); remove "
+                                  f"the folder or use another --out")
     else:
         cfg = preset.regressor_config(scheme, "mimo", K, scale, seed)
         res = train_regressor(trn, kps, cfg, out_dir=run_dir, val=val, resume=True, progress=progress,
@@ -81,23 +103,27 @@ def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet,
     info = ds.models_info
     pts = tiebreak_model_points(ds, obj_ids, preset.model_points, seed)
     chosen = select_subsets(voted, pts, {o: float(info[o].diameter) for o in objs},
-                            {o: bool(info[o].is_symmetric) for o in objs}, sel_cfg, obj_ids=objs, progress=progress)
+                            {o: bool(info[o].is_symmetric) for o in objs}, sel_cfg, obj_ids=objs, progress=progress,
+                            baselines={f: bank.indices(f).tolist() for f in extra})
     t3 = time.perf_counter()
     return KeypointSet({o: bank.keypoints[o][chosen[o].indices] for o in obj_ids}, KIND, sch.vote_type, seed,
                        str(ds.root),
                        {"scheme": scheme, "bank": bank_cfg.to_json(), "bank_size": M, "fixed_columns": K - M,
-                        "network": str(run_dir), "validation_segments": len(val),
+                        "network": str(run_dir), "validation_segments": len(val), "baselines": list(extra),
                         "bank_train_s": train_s, "vote_s": t2 - t1, "select_s": t3 - t2,
                         **selection_params(bank.families, chosen, sel_cfg)})
 
 
 def selected_sets(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, preset: BenchPreset,
                   obj_ids: list[int], scale: float, progress: bool = True,
-                  timings: dict[str, float] | None = None, workers: int = 1
+                  timings: dict[str, float] | None = None, workers: int = 1,
+                  sets: Mapping[tuple[str, str], Mapping[int, np.ndarray]] | None = None
                   ) -> dict[tuple[str, str], dict[int, np.ndarray]]:
     """{(scheme, "selected"): {obj_id: (K, 3) mm}} for every scheme of the preset when it uses the selected set
     (else {}); each cached in DIR/keypoints/<scheme>_selected.json and read back from there. workers > 1: the
-    schemes still to select run in that many spawned processes (keygnet.bench.parallel's thread share each)."""
+    schemes still to select run in that many spawned processes (keygnet.bench.parallel's thread share each). sets:
+    the run's other sets {(scheme, kind): {obj_id: (N, 3) mm}} (keygnet.bench.keypoints.keypoint_sets), where the
+    preset's `select_baselines` are taken from."""
     if not uses_selected(preset):
         return {}
     layout = RunLayout(Path(out))
@@ -113,7 +139,8 @@ def selected_sets(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, pr
         threads = worker_threads(preset, workers)
         with cf.ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=mp.get_context("spawn"),
                                     initializer=die_with_parent) as pool:
-            done = {s: pool.submit(_select_task, str(out), preset, s, threads) for s in todo}
+            done = {s: pool.submit(_select_task, str(out), preset, s, threads, _baselines(preset, s, sets))
+                    for s in todo}
             for s, f in done.items():
                 seconds = f.result()  # raises the first failing scheme's error
                 if timings is not None:
@@ -122,14 +149,24 @@ def selected_sets(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet, pr
     for scheme in todo:
         t0 = time.perf_counter()
         save_keypoints(layout.keypoint_file(scheme, KIND),
-                       select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress))
+                       select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress,
+                                        _baselines(preset, scheme, sets)))
         if timings is not None:
             timings[f"{scheme}_{KIND}"] = time.perf_counter() - t0
     return {(s, KIND): dict(load_keypoints(layout.keypoint_file(s, KIND), known_obj_ids=None).keypoints)
             for s in preset.schemes}
 
 
-def _select_task(out: str, preset: BenchPreset, scheme: str, threads: int) -> float:
+def _baselines(preset: BenchPreset, scheme: str, sets: Mapping[tuple[str, str], Mapping[int, np.ndarray]] | None
+               ) -> dict[str, dict[int, np.ndarray]]:
+    """{kind: {obj_id: (N, 3) mm}}: the scheme's sets of the preset's select_baselines, from the run's sets."""
+    sets = sets or {}
+    return {k: {int(o): np.asarray(v) for o, v in sets[(scheme, k)].items()} for k in preset.select_baselines
+            if (scheme, k) in sets}
+
+
+def _select_task(out: str, preset: BenchPreset, scheme: str, threads: int,
+                 baselines: Mapping[str, Mapping[int, np.ndarray]] | None = None) -> float:
     """A worker's task: one scheme's selected set from the run's data on disk, written to DIR/keypoints/; its
     seconds."""
     from .. import jit
@@ -138,7 +175,7 @@ def _select_task(out: str, preset: BenchPreset, scheme: str, threads: int) -> fl
     jit.set_threads(threads)
     t0 = time.perf_counter()
     _, ds, obj_ids, trn, val, scale = split_data(Path(out), preset.data, preset.val_fraction, progress=False)
-    kp = select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress=False)
+    kp = select_keypoints(out, ds, trn, val, preset, scheme, obj_ids, scale, progress=False, baselines=baselines)
     save_keypoints(RunLayout(Path(out)).keypoint_file(scheme, KIND), kp)
     return time.perf_counter() - t0
 
