@@ -24,8 +24,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="sizes and budgets: tiny (CI, < 3 min), small (this 2-core CPU, < 90 min), verdict (small "
                         "with 3 training seeds and dedicated confirming networks, < 150 min), select (the keypoints "
                         "chosen from a bank by validation pose error against the heuristic and KeyGNet, each with "
-                        "its own networks, 3 seeds), select-guarded (the same with the heuristic and KeyGNet sets as the "
-                        "search's baselines and 30 %% of the validation segments held out), paper (a GPU)")
+                        "its own networks, 3 seeds), select-guarded (the same with the heuristic and KeyGNet sets "
+                        "as the search's baselines and 30 %% of the validation segments held out), paper (a GPU)")
     p.add_argument("--out", type=Path, required=True, help="output folder (resumed when it holds a run)")
     p.add_argument("--device", default=None, help="cpu | cuda | cuda:N | auto (default: the preset's)")
     p.add_argument("--seed", type=int, default=0,
