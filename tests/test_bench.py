@@ -137,6 +137,44 @@ def test_tiny_resumes_without_retraining(tiny_run):
 
 
 @pytest.mark.slow
+def test_report_only_reports_the_finished_units_and_computes_nothing(tiny_run, tmp_path, capsys):
+    import shutil
+
+    from keygnet.cli import main
+
+    out = tmp_path / "tiny"
+    shutil.copytree(tiny_run, out)
+    before = json.loads((out / "results.json").read_text())
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "nets").rglob("*.pt")}
+    gone = sorted(p.name[:-5] for p in (out / "units").glob("synth__radial__*__mimo__*.json"))
+    assert gone
+    for name in gone:
+        (out / "units" / f"{name}.json").unlink()
+    res = run_bench(out, get_preset("tiny"), progress=False, report_only=True)
+    assert res.computed == [] and res.trained == []
+    assert sorted(res.missing) == sorted(n for n in gone if not n.endswith("__icp"))
+    assert not any((out / "units" / f"{n}.json").exists() for n in gone)  # nothing was scored again
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert "(PARTIAL)" in (out / "results.md").read_text().splitlines()[0]
+    after = json.loads((out / "results.json").read_text())
+    key = lambda r: (r.get("test"), r["scheme"], r["keypoints"], r["mode"], str(r["obj_id"]))  # noqa: E731
+    b = {key(r): r for r in before}
+    a = {key(r): r for r in after}
+    # the missing units' rows are gone; every other row is the full run's
+    assert not any(k[0] == "synth" and k[1] == "radial" and k[3] == "mimo" for k in a)
+    assert any(k[0] == "synth" and k[1] == "radial" and k[3] == "mimo" for k in b)
+    for k in a:
+        assert a[k]["add_s"] == pytest.approx(b[k]["add_s"]), k
+    # the CLI says so; a folder without a run is one line, exit 2
+    assert main(["bench", "--preset", "tiny", "--out", str(out), "--report-only", "--quiet"]) == 0
+    assert "PARTIAL: " in capsys.readouterr().out
+    assert main(["bench", "--preset", "tiny", "--out", str(tmp_path / "empty"), "--report-only", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no benchmark run to report" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "empty").exists()
+
+
+@pytest.mark.slow
 def test_tiny_units_in_parallel_processes(tiny_run, tmp_path):
     """--workers 2 runs the (scheme, mode, seed) groups in spawned processes: the same units and rows as one process
     (up to the float order of another thread count), each network trained once, by the worker that needs it."""

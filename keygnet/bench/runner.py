@@ -42,6 +42,7 @@ class BenchResult:
     paths: dict[str, Path] = field(default_factory=dict)
     computed: list[str] = field(default_factory=list)  # units computed in this call (the rest were read back)
     trained: list[str] = field(default_factory=list)  # units whose networks trained in this call
+    missing: list[str] = field(default_factory=list)  # units not done yet (report_only: left out of the report)
 
 
 def _finite(v: Any) -> float | None:
@@ -377,8 +378,12 @@ def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
 
 
 def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progress: bool = True,
-              workers: int = 1, group: tuple[str, str, int | None] | None = None) -> BenchResult:
+              workers: int = 1, group: tuple[str, str, int | None] | None = None,
+              report_only: bool = False) -> BenchResult:
     """Run (or resume) the benchmark of a preset into OUT; write results.json, results.md and the plots.
+
+    report_only: compute nothing; report the units OUT already holds (a run still going, or stopped), the report
+    marked PARTIAL where some are missing (BenchResult.missing). OUT must hold the preset's run and its keypoint sets.
 
     workers: processes for the data generation and, after the data and the keypoint sets, for the units: each
     (scheme, mode, training seed) group of units runs in its own process (keygnet.bench.parallel; same files as one
@@ -394,8 +399,10 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     from .report import write_contrasts, write_report
 
     out = Path(out)
+    if report_only:
+        _check_reportable(out, preset)
     out.mkdir(parents=True, exist_ok=True)
-    _check_preset(out, preset, resume)
+    _check_preset(out, preset, resume or report_only)
     if preset.num_threads > 0:
         import torch
 
@@ -435,9 +442,10 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     records: list[dict[str, Any]] = []
     computed: list[str] = []
     trained: list[str] = []
+    missing: list[str] = []
     if group is not None:
         units = [u for u in units if (u.scheme, u.mode, u.seed) == tuple(group)]
-    elif workers > 1:
+    elif workers > 1 and not report_only:
         from .parallel import run_groups
 
         paths = [(u, layout.unit_file(u.name(t[0]))) for u in units for t in tests]
@@ -466,6 +474,10 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
                 records.append(read_json(path))
                 if with_icp:
                     records.append(read_json(icp_path))
+                bar.update(1)
+                continue
+            if report_only:
+                missing.append(name)
                 bar.update(1)
                 continue
             extra: dict[int, dict[str, Any]] = {}
@@ -541,12 +553,13 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
     add_relative_times(records, trn, val, {(s, set_name(s, kind)): scheme_keypoints(v, centres, s)
                                            for (s, kind), v in sets.items()})
     rows = pooled_rows(records)
-    result = BenchResult(out, rows, computed=computed, trained=trained)
+    result = BenchResult(out, rows, computed=computed, trained=trained, missing=missing)
     write_json(out / "results.json", rows)
     result.paths["results.json"] = out / "results.json"
     con = bench_contrasts(records, preset)
     result.paths["contrasts.json"] = write_contrasts(out, con)
-    result.paths.update(write_report(out, rows, preset, units_dir=layout.units, contrasts=con))
+    result.paths.update(write_report(out, rows, preset, units_dir=layout.units, contrasts=con,
+                                     partial=bool(missing)))
     if uses_selected(preset) and not preset.paired:
         result.paths.update(write_cost_table(out, preset))
     log = out / "runs.jsonl"
@@ -554,6 +567,19 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
         f.write(json.dumps({"time": time.strftime("%Y-%m-%dT%H:%M:%S"), "computed": computed, "trained": trained,
                             "timings": timings}) + "\n")
     return result
+
+
+def _check_reportable(out: Path, preset: BenchPreset) -> None:
+    """A folder `report_only` can report: a run of this preset with every keypoint set made (nothing to compute)."""
+    from .keypoints import set_name
+
+    if not (out / "preset.json").is_file():
+        raise ConfigError(f"{out}: no benchmark run to report (no preset.json); run `keygnet bench` into it first")
+    layout = RunLayout(out)
+    absent = [f"{s}_{set_name(s, k)}" for s in preset.schemes for k in preset.used_kinds
+              if not layout.keypoint_file(s, set_name(s, k)).is_file()]
+    if absent:
+        raise ConfigError(f"{out}: the run has not made its keypoint sets {absent} yet; nothing to report")
 
 
 def run_group(out: str, preset: BenchPreset, group: tuple[str, str, int | None], threads: int

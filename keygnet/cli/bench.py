@@ -41,6 +41,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="processes for the data generation and then for the units, one (scheme, mode, training "
                         "seed) group per process with the threads shared out (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--report-only", action="store_true",
+                   help="compute nothing: write results.json, results.md and contrasts.json from the units DIR "
+                        "already holds (a run still going or stopped; the report is marked PARTIAL where units are "
+                        "missing)")
     p.set_defaults(func=run, resume=True)
 
 
@@ -58,12 +62,14 @@ def run(args: argparse.Namespace) -> int:
     check_writable(args.out, directory=True)
     preset = get_preset(args.preset, seed=args.seed, schemes=tuple(args.schemes) if args.schemes else None,
                         device=args.device, train_seeds=None if args.seeds is None else tuple(range(args.seeds)))
-    res = run_bench(args.out, preset, resume=args.resume, progress=not args.quiet, workers=args.workers)
+    res = run_bench(args.out, preset, resume=args.resume, progress=not args.quiet, workers=args.workers,
+                    report_only=args.report_only)
     for test in ("synth", "real"):
         t = summary_table(res.rows, test)
         if t:
             print(f"\n{test}:\n{t}")
-    print(f"\n{len(res.computed)} units computed, {len(res.rows)} rows")
+    print(f"\n{len(res.computed)} units computed, {len(res.rows)} rows"
+          + (f"; PARTIAL: {len(res.missing)} units not done yet" if res.missing else ""))
     for name, path in res.paths.items():
         print(f"wrote {path}")
     return 0
