@@ -7,8 +7,8 @@ import pytest
 
 from keygnet.bop.dataset import BopDataset
 from keygnet.errors import ConfigError
-from keygnet.keypoints.bank import (BankConfig, bank_from_keypoint_set, bank_keypoint_set, build_bank,
-                                    fibonacci_sphere)
+from keygnet.keypoints.bank import (BankConfig, KeypointBank, bank_from_keypoint_set, bank_keypoint_set,
+                                    build_bank, fibonacci_sphere, untrained_object)
 from keygnet.keypoints.io import load_keypoints, save_keypoints
 
 
@@ -80,3 +80,20 @@ def test_bank_config_and_extras_are_checked(lmo_root):
     with pytest.raises(ConfigError, match="different keypoint counts"):
         build_bank(ds, objs, BankConfig(fps=2, samples=1000), {"x": {objs[0]: np.zeros((2, 3)),
                                                                      objs[1]: np.zeros((3, 3))}})
+
+
+def test_family_counts_and_which_object_a_network_was_not_trained_on():
+    bank = KeypointBank({1: np.zeros((5, 3))}, ("fps", "fps", "shell_0.5", "fps", "set:heuristic"))
+    assert bank.family_counts() == {"fps": 3, "shell_0.5": 1, "set:heuristic": 1}
+    assert list(bank.family_counts()) == ["fps", "shell_0.5", "set:heuristic"]  # first appearance
+    rng = np.random.default_rng(0)
+    want = {1: rng.normal(size=(4, 3)), 2: rng.normal(size=(4, 3))}
+    centre = np.zeros((1, 3))
+    net = {1: np.vstack([want[1], centre]), 2: np.vstack([want[2], centre])}
+    assert untrained_object(net, want, [1, 2]) is None  # the bank, then a fixed column: trained on it
+    assert untrained_object(net, want, [1, 2], exact=True) == 1  # but not exactly the bank
+    assert untrained_object(net, net, [1, 2], exact=True) is None
+    assert untrained_object({1: net[1]}, want, [1, 2]) == 2  # an object the network never saw
+    moved = {1: net[1], 2: net[2] + np.array([0.0, 0.0, 1e-3])}
+    assert untrained_object(moved, want, [1, 2]) == 2
+    assert untrained_object({1: want[1][:3], 2: net[2]}, want, [1, 2]) == 1  # fewer keypoints than the bank

@@ -53,7 +53,7 @@ def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet,
     """Train (or resume) the scheme's bank network on `trn`, vote the bank on `val` and choose each object's subset;
     returns the chosen set as a KeypointSet (the anchor's centre not included; params record how it was chosen).
     baselines: {kind: {obj_id: (N, 3) mm}}, the scheme's sets of `preset.select_baselines` (appended to the bank)."""
-    from ..keypoints.bank import BankConfig, build_bank
+    from ..keypoints.bank import BankConfig, build_bank, untrained_object
     from ..pose.pipeline import PipelineConfig, tiebreak_model_points
     from ..pose.regressor import VoteRegressor, train_regressor
     from ..pose.schemes import get_scheme
@@ -84,11 +84,10 @@ def select_keypoints(out: str | Path, ds: Any, trn: SegmentSet, val: SegmentSet,
     if (run_dir / "regressor.pt").is_file() and (run_dir / "history.json").is_file():
         reg = VoteRegressor.load(run_dir / "regressor.pt", device=preset.device)
         history = read_json(run_dir / "history.json")
-        for o in obj_ids:  # the network must be the one trained on this bank
-            have = np.asarray(reg.keypoints.get(o, np.zeros((0, 3))), np.float64)
-            if have.shape != kps[o].shape or not np.allclose(have, kps[o], atol=1e-6):
-                raise ConfigError(f"{run_dir}: this bank network was trained on another bank (object {o}); remove "
-                                  f"the folder or use another --out")
+        o = untrained_object(reg.keypoints, kps, obj_ids, exact=True)  # it must be the network of this bank
+        if o is not None:
+            raise ConfigError(f"{run_dir}: this bank network was trained on another bank (object {o}); remove "
+                              f"the folder or use another --out")
     else:
         cfg = preset.regressor_config(scheme, "mimo", K, scale, seed)
         res = train_regressor(trn, kps, cfg, out_dir=run_dir, val=val, resume=True, progress=progress,

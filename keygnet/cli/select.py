@@ -118,7 +118,7 @@ def _bank_inputs(args: argparse.Namespace) -> _BankInputs:
 
     from ..bop.dataset import BopDataset
     from ..errors import ConfigError
-    from ..keypoints.bank import bank_from_keypoint_set
+    from ..keypoints.bank import bank_from_keypoint_set, untrained_object
     from ..keypoints.io import load_keypoints
     from ..pose.oracle import OracleVotes
     from ..pose.regressor import VoteRegressor
@@ -133,17 +133,16 @@ def _bank_inputs(args: argparse.Namespace) -> _BankInputs:
     missing = sorted(set(objs) - set(bank.keypoints))
     if missing:
         raise ConfigError(f"{args.keypoints}: the bank has no candidates for objects {missing} of the segments")
-    M = len(bank.families)
     if args.bank is not None:
         source = VoteRegressor.load(args.bank, device=args.device)
         scheme = source.scheme
         if args.scheme and args.scheme != scheme:
             raise ConfigError(f"--bank: the network predicts {scheme!r} votes, not {args.scheme!r}")
         kps = {int(o): np.asarray(v, np.float64) for o, v in source.keypoints.items()}
-        for o in objs:
-            if o not in kps or len(kps[o]) < M or not np.allclose(kps[o][:M], bank.keypoints[o], atol=1e-6):
-                raise ConfigError(f"--bank {args.bank}: the network was not trained on the bank {args.keypoints} "
-                                  f"(object {o}'s keypoints differ)")
+        o = untrained_object(kps, bank.keypoints, objs)
+        if o is not None:
+            raise ConfigError(f"--bank {args.bank}: the network was not trained on the bank {args.keypoints} "
+                              f"(object {o}'s keypoints differ)")
         label = str(args.bank)
     else:
         if args.scheme is None:
@@ -183,11 +182,8 @@ def run_bank(args: argparse.Namespace) -> int:
         extra[name] = load_keypoints(Path(path), known_obj_ids=ds.obj_ids).keypoints
     bank = build_bank(ds, objs, cfg, extra)
     save_keypoints(args.out, bank_keypoint_set(bank, cfg, str(ds.root), list(extra)))
-    counts: dict[str, int] = {}
-    for f in bank.families:
-        counts[f] = counts.get(f, 0) + 1
     print(f"{len(objs)} objects x {len(bank.families)} candidates: "
-          + ", ".join(f"{k} {v}" for k, v in counts.items()))
+          + ", ".join(f"{k} {v}" for k, v in bank.family_counts().items()))
     print(f"wrote {args.out}")
     return 0
 
@@ -211,7 +207,7 @@ def run_select(args: argparse.Namespace) -> int:
     seg, ds, bank, objs, source, scheme, kps = inp[:7]
     M = len(bank.families)
     K = len(kps[objs[0]])
-    baselines = _baselines(bank.families, args.baseline, cfg.num_keypoints, args.keypoints)
+    baselines = _baselines(bank, args.baseline, cfg.num_keypoints, args.keypoints)
     voted = vote_bank(seg, {o: kps[o] for o in objs}, source, PipelineConfig(scheme=scheme),
                       model_points=tiebreak_model_points(ds, objs, seed=args.seed)
                       if get_scheme(scheme).uses_model_points else None,
@@ -242,13 +238,12 @@ def run_select(args: argparse.Namespace) -> int:
     return 0
 
 
-def _baselines(families: Sequence[str], names: Sequence[str], n: int, bank_path: Path) -> dict[str, list[int]]:
-    """{name: candidate indices} of the --baseline families; each must be a family of exactly n candidates."""
+def _baselines(bank: Any, names: Sequence[str], n: int, bank_path: Path) -> dict[str, list[int]]:
+    """{name: candidate indices} of the --baseline families of `bank` (a KeypointBank); each must be a family of
+    exactly n candidates."""
     from ..errors import ConfigError
 
-    counts: dict[str, int] = {}
-    for f in families:
-        counts[f] = counts.get(f, 0) + 1
+    counts = bank.family_counts()
     fits = sorted(f for f, c in counts.items() if c == n)
     out: dict[str, list[int]] = {}
     for name in names:
@@ -258,7 +253,7 @@ def _baselines(families: Sequence[str], names: Sequence[str], n: int, bank_path:
             what = "is not a family of" if name not in counts else f"has {counts[name]} candidates in"
             raise ConfigError(f"--baseline {name!r} {what} the bank {bank_path}; families of --num-keypoints {n}: "
                               + (", ".join(fits) or "none"))
-        out[name] = [i for i, f in enumerate(families) if f == name]
+        out[name] = bank.indices(name).tolist()
     return out
 
 

@@ -11,6 +11,7 @@ network predicts all of them; `KeypointBank.families[j]` names candidate j's fam
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping, NamedTuple, Sequence
 
@@ -69,6 +70,26 @@ class KeypointBank(NamedTuple):
     def indices(self, family: str) -> np.ndarray:
         """The candidate indices of one family, ascending."""
         return np.flatnonzero(np.asarray(self.families) == family)
+
+    def family_counts(self) -> dict[str, int]:
+        """{family: its number of candidates}, in the order the families first appear."""
+        return dict(Counter(self.families))
+
+
+def untrained_object(network_keypoints: Mapping[int, np.ndarray], keypoints: Mapping[int, np.ndarray],
+                     obj_ids: Sequence[int], exact: bool = False) -> int | None:
+    """The first of obj_ids whose network keypoints {obj_id: (K, 3) mm} do not start with `keypoints` {obj_id:
+    (M, 3) mm} (exact: are not exactly them, K = M), to 1e-6 mm; None when the network was trained on them all."""
+    for o in obj_ids:
+        have = network_keypoints.get(int(o))
+        want = np.asarray(keypoints[int(o)], np.float64)
+        if have is None:
+            return int(o)
+        have = np.asarray(have, np.float64)
+        if len(have) < len(want) or (exact and len(have) != len(want)) or \
+                not np.allclose(have[:len(want)], want, atol=1e-6):
+            return int(o)
+    return None
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:

@@ -314,7 +314,6 @@ def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diam
             d_held, memo_held = _rows(d_all, held_rows), {}
             held_values = {"search": score(best, d_held, memo_held)}
             held_values.update({name: score(key, d_held, memo_held) for name, key in base.items()})
-            held_value = held_values["search"]
             contenders = [*base, "search"]  # on equal held-out values a baseline is kept: no change without evidence
             kept = min(contenders, key=lambda k: (held_values[k], contenders.index(k)))
             best, held_value = base.get(kept, best), held_values[kept]
