@@ -15,11 +15,13 @@ def available() -> bool:
 
 
 @functools.cache
-def compile_kernel(fn: Callable) -> Callable:
-    """fn compiled by numba (nopython, parallel, cached beside its module; a few seconds the first time).
+def compile_kernel(fn: Callable, parallel: bool = True) -> Callable:
+    """fn compiled by numba (nopython, parallel unless `parallel` is False, cached beside its module; a few seconds
+    the first time).
 
     fn writes its parallel loops as `for ... in _prange(...)`, `_prange` a global of its module bound to `range`:
-    it is rebound to numba.prange here, before compiling.
+    it is rebound to numba.prange here, before compiling (a serial kernel, parallel False, runs them as ranges: for
+    loops of many short tasks, where starting threads costs more than it saves).
 
     Each call runs on torch's thread count (when torch is loaded), and leaves torch's count as it found it: numba's
     OpenMP layer would otherwise run on all cores and set the process's OpenMP count, so torch's too, to that.
@@ -27,7 +29,7 @@ def compile_kernel(fn: Callable) -> Callable:
     import numba
 
     fn.__globals__["_prange"] = numba.prange
-    kernel = numba.njit(cache=True, parallel=True, nogil=True)(fn)
+    kernel = numba.njit(cache=True, parallel=parallel, nogil=True)(fn)
 
     @functools.wraps(fn)
     def call(*args):

@@ -131,6 +131,16 @@ def test_tiny_resumes_without_retraining(tiny_run):
     # a second full run computes nothing
     res = run_bench(out, get_preset("tiny"), progress=False)
     assert res.computed == [] and res.trained == []
+    # fewer training seeds: nothing is computed, and the report pools the seeds given
+    fewer = get_preset("tiny", train_seeds=(0,))
+    assert len(get_preset("tiny").seeds) > 1
+    res = run_bench(out, fewer, progress=False)
+    assert res.computed == [] and res.trained == [] and res.missing == []
+    assert {tuple(r["seeds"]) for r in json.loads((out / "results.json").read_text())
+            if r["mode"] != "oracle"} == {(0,)}
+    run_bench(out, get_preset("tiny"), progress=False)  # and back: the folder's units of every seed
+    assert {tuple(r["seeds"]) for r in json.loads((out / "results.json").read_text())
+            if r["mode"] != "oracle"} == {tuple(get_preset("tiny").seeds)}
     # another preset into the same folder is refused
     with pytest.raises(ConfigError):
         run_bench(out, get_preset("tiny", seed=1), progress=False)
@@ -193,6 +203,8 @@ def test_tiny_units_in_parallel_processes(tiny_run, tmp_path):
     res = run_bench(out, get_preset("tiny"), progress=False, workers=2)
     assert sorted(res.computed) == gone
     assert sorted(res.trained) == nets
+    assert res.missing == []  # every unit done: the report is complete, not titled PARTIAL
+    assert "PARTIAL" not in (out / "results.md").read_text().splitlines()[0]
     after = json.loads((out / "results.json").read_text())
     key = lambda r: (r.get("test"), r["scheme"], r["keypoints"], r["mode"], str(r["obj_id"]))  # noqa: E731
     b = {key(r): r for r in before}

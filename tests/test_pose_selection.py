@@ -187,6 +187,13 @@ def test_baselines_start_the_swaps_and_win_the_holdout_unless_beaten(lmo_bank):
         assert sel[o].kept == min(["far", "near", "search"], key=lambda k: (hv[k], ["far", "near", "search"].index(k)))
         if sel[o].kept != "search":
             assert sel[o].indices.tolist() == sorted({"far": far, "near": near}[sel[o].kept])
+        else:
+            assert sel[o].search_indices.tolist() == sel[o].indices.tolist()
+        # the search's own subset is recorded whichever is kept; its held-out value is the "search" contender's
+        d_all = _object_data(bv, o, pts[o], dia[o], False)
+        _, held = holdout_rows(len(d_all.R), 0.4, 2, o)
+        own_ref = objective_value("offset", _rows(d_all, held), np.array([*sel[o].search_indices, M]), hcfg)
+        assert hv["search"] == pytest.approx(own_ref, abs=1e-12)
         # the held-out value is the objective on exactly the held-out rows
         d_all = _object_data(bv, o, pts[o], dia[o], False)
         _, held = holdout_rows(len(d_all.R), 0.4, 2, o)
@@ -201,6 +208,8 @@ def test_baselines_start_the_swaps_and_win_the_holdout_unless_beaten(lmo_bank):
     rec = selection_params(bank.families, sel, hcfg)
     assert rec["holdout"] == 0.4 and set(rec["kept"]) == {str(o) for o in objs}
     assert rec["holdout_values"][str(objs[0])] == dict(sel[objs[0]].holdout_values)
+    assert rec["search_indices"] == {str(o): sel[o].search_indices.tolist() for o in objs}
+    assert any(rec["search_indices"][str(o)] != rec["indices"][str(o)] for o in objs)
     assert "holdout_values" not in selection_params(bank.families, plain, cfg)
 
 
@@ -213,3 +222,30 @@ def test_baselines_are_checked(lmo_bank):
     for bad in ([0, 1], [0, 1, 1], [0, 1, M]):  # wrong count, repeated, a fixed column (the centre)
         with pytest.raises(ConfigError, match="baseline 'b' must be 3 distinct"):
             select_subsets(bv, pts, dia, {}, cfg, baselines={"b": bad})
+
+
+def test_vector_fit_is_the_schemes_pnp_batched(lmo_bank):
+    """The search's batched PnP (keygnet.pose.pnp_batch) against the scheme's per-segment fit (OpenCV's EPnP + LM):
+    the same failures, and the same ADD(S) wherever the pose is near (a badly posed problem may end in another local
+    minimum of the reprojection error from the same start)."""
+    ds, seg, bank, pts = lmo_bank
+    bv = _voted(lmo_bank, "vector")
+    sch = get_scheme("vector")
+    rng = np.random.default_rng(0)
+    e_b, e_r = [], []
+    for o in seg.object_ids:
+        d = _object_data(bv, int(o), pts[o], ds.models_info[o].diameter, False)
+        for _ in range(4):
+            cols = np.sort(rng.choice(bv.voted.shape[1], size=5, replace=False))
+            R, t, ok = _fit("vector", d, cols)
+            fits = [sch.fit_pose(d.voted[s, cols], d.model_kp[cols], d.K[s]) for s in range(len(d.R))]
+            np.testing.assert_array_equal(ok, [f.ok for f in fits])
+            e_b.append(add_s_errors(d, R, t, ok))
+            e_r.append(add_s_errors(d, np.stack([f.R for f in fits]), np.stack([f.t for f in fits]), ok))
+    e_b, e_r = np.concatenate(e_b), np.concatenate(e_r)
+    fin = np.isfinite(e_r)
+    np.testing.assert_array_equal(fin, np.isfinite(e_b))
+    near = fin & (np.minimum(e_b, e_r) < 0.5)
+    assert near.sum() >= 5
+    np.testing.assert_allclose(e_b[near], e_r[near], rtol=1e-3, atol=1e-4)
+    assert np.isclose(e_b[fin], e_r[fin], rtol=1e-3, atol=1e-4).mean() >= 0.9

@@ -357,14 +357,16 @@ def _field_defaults() -> dict[str, Any]:
 
 
 def _check_preset(out: Path, preset: BenchPreset, resume: bool) -> None:
-    """Record the preset in OUT/preset.json; a resumed run must use the same settings (schemes may differ)."""
+    """Record the preset in OUT/preset.json; a resumed run must use the same settings (the schemes and the training
+    seeds may differ: every unit is one scheme's and one seed's, so a run grows by schemes or seeds without touching
+    what it holds, and reports the units of the seeds it is given)."""
     path = out / "preset.json"
     mine = preset.to_json()
     if path.is_file():
         if not resume:
             raise ConfigError(f"{out} already holds a benchmark run: resume it (the default) or choose another --out")
         old = read_json(path)
-        runtime = ("schemes", "device", "num_threads")
+        runtime = ("schemes", "device", "num_threads", "seeds")
         mine = json.loads(json.dumps(mine))
         # a field the recorded preset predates matches when it has its default (the run could not have used it)
         defaults = json.loads(json.dumps(_field_defaults()))
@@ -449,10 +451,10 @@ def run_bench(out: str | Path, preset: BenchPreset, resume: bool = True, progres
         from .parallel import run_groups
 
         paths = [(u, layout.unit_file(u.name(t[0]))) for u in units for t in tests]
-        missing = [(u, p) for u, p in paths if not p.is_file()]
-        groups = list(dict.fromkeys((u.scheme, u.mode, u.seed) for u, _ in missing))
+        todo = [(u, p) for u, p in paths if not p.is_file()]  # not `missing`: that is what is still absent after
+        groups = list(dict.fromkeys((u.scheme, u.mode, u.seed) for u, _ in todo))
         if len(groups) > 1:
-            computed, trained = run_groups(run_group, out, preset, groups, workers, [p for _, p in missing],
+            computed, trained = run_groups(run_group, out, preset, groups, workers, [p for _, p in todo],
                                            progress)
     oracle_cfg = OracleConfig(preset.oracle_noise_mm, preset.oracle_noise_per_100mm, preset.oracle_outliers, seed,
                               preset.oracle_shared)

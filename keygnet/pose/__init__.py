@@ -8,6 +8,7 @@ Modules, in the order data flows through them:
 - `oracle`: GT votes + distance-dependent noise + outliers, in place of the network;
 - `vote_accumulation`: votes -> keypoints: radial shell accumulator + trilateration, offset MeanShift, vector RANSAC;
 - `fitting`: Kabsch/Horn and PnP;
+- `pnp_batch`: PnP for many segments at once (OpenCV's EPnP start, a batched Levenberg-Marquardt refinement);
 - `refine`: pose refinement: the radial robust least squares on all radii, point-to-plane ICP;
 - `pipeline`: segments + vote source + voting -> poses, keypoint errors, BOP results CSV.
 
@@ -22,6 +23,7 @@ from typing import Any
 _EXPORTS = {
     "kabsch": "fitting", "solve_pnp": "fitting", "PnPConfig": "fitting", "nearest_rotation": "fitting",
     "RigidFit": "fitting", "PoseFit": "fitting",
+    "solve_pnp_batch": "pnp_batch", "refine_pnp_lm": "pnp_batch", "PoseFits": "pnp_batch",
     "RadialConfig": "vote_accumulation", "OffsetConfig": "vote_accumulation", "VectorConfig": "vote_accumulation",
     "VotingConfig": "vote_accumulation", "VotedKeypoints": "vote_accumulation", "vote_radial": "vote_accumulation",
     "vote_offset": "vote_accumulation", "vote_vector": "vote_accumulation",

@@ -2,10 +2,11 @@
 
 Each keypoint is voted on its own (its accumulator, MeanShift or RANSAC sees only its own votes), so the bank's
 keypoints are voted once per validation segment (`vote_bank`), and any subset's pose is then a fit to those voted
-keypoints: Kabsch for the 3D schemes (batched over segments), PnP for the 2D one. The search (`select_subsets`)
-runs per object: the best start among the triples of the `init_pool` candidates with the smallest voted-keypoint
-error, then a beam search that adds one candidate at a time up to `num_keypoints`, then swap passes that replace one
-member while the objective improves. Ties are broken by a seeded order, so the same seed gives the same subsets.
+keypoints: Kabsch for the 3D schemes, PnP for the 2D one (keygnet.pose.pnp_batch: OpenCV's EPnP start, a compiled
+LM refinement), both batched over segments. The search (`select_subsets`) runs per object: the best start among the
+triples of the `init_pool` candidates with the smallest voted-keypoint error, then a beam search that adds one
+candidate at a time up to `num_keypoints`, then swap passes that replace one member while the objective improves.
+Ties are broken by a seeded order, so the same seed gives the same subsets.
 (Radial's mirror tie-break sees the whole bank when it votes, so radial subsets are scored slightly optimistically.)
 
 Baselines (named whole subsets of the bank, e.g. the heuristic and learned sets appended to it) compete with the
@@ -91,8 +92,9 @@ class BankVoted(NamedTuple):
 class Selection(NamedTuple):
     """One object's chosen subset: candidate indices (ascending, fixed columns excluded), its objective value on the
     search's segments, the objective of the best start, the number of subsets scored, which contender was kept
-    ("search", or a baseline's name), and with a holdout the objective on the held-out segments of the chosen
-    subset and of every contender ({"search": v, baseline: v, ...}; NaN / empty without one)."""
+    ("search", or a baseline's name), with a holdout the objective on the held-out segments of the chosen
+    subset and of every contender ({"search": v, baseline: v, ...}; NaN / empty without one), and the search's own
+    subset (candidate indices, ascending; the same as `indices` unless a baseline was kept)."""
 
     indices: np.ndarray
     value: float
@@ -101,6 +103,7 @@ class Selection(NamedTuple):
     kept: str = "search"
     holdout_value: float = float("nan")
     holdout_values: Mapping[str, float] | None = None
+    search_indices: np.ndarray | None = None
 
 
 def vote_bank(segments: SegmentSet, keypoints: Mapping[int, np.ndarray], source: Any, config: Any = None,
@@ -181,13 +184,10 @@ def _fit(scheme: str, d: _ObjectData, cols: np.ndarray) -> tuple[np.ndarray, np.
         with np.errstate(invalid="ignore", divide="ignore"):
             R, t = kabsch(src, np.where(good[..., None], v, 0.0), good.astype(np.float64))
         return np.asarray(R), np.asarray(t), ok
-    R = np.repeat(np.eye(3)[None], S, 0)
-    t = np.zeros((S, 3))
-    ok = np.zeros(S, bool)
-    for s in range(S):
-        f = sch.fit_pose(v[s], d.model_kp[cols], d.K[s])
-        R[s], t[s], ok[s] = f.R, f.t, f.ok
-    return R, t, ok
+    from .pnp_batch import solve_pnp_batch
+
+    f = solve_pnp_batch(d.model_kp[cols], v, d.K)  # the scheme's PnP (EPnP, then LM on all points), batched
+    return f.R, f.t, f.ok
 
 
 def add_s_errors(d: _ObjectData, R: np.ndarray, t: np.ndarray, ok: np.ndarray) -> np.ndarray:
@@ -309,6 +309,7 @@ def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diam
                         break
             if not improved:
                 break
+        found = np.asarray(sorted(best), np.int64)
         kept, held_value, held_values = "search", float("nan"), None
         if len(held_rows):
             d_held, memo_held = _rows(d_all, held_rows), {}
@@ -318,7 +319,7 @@ def select_subsets(bank: BankVoted, model_points: Mapping[int, np.ndarray], diam
             kept = min(contenders, key=lambda k: (held_values[k], contenders.index(k)))
             best, held_value = base.get(kept, best), held_values[kept]
         out[o] = Selection(np.asarray(sorted(best), np.int64), score(best), start_value, len(cache), kept,
-                           held_value, held_values)
+                           held_value, held_values, found)
     return out
 
 
@@ -326,7 +327,8 @@ def selection_params(families: Sequence[str], chosen: Mapping[int, Selection], c
                      ) -> dict[str, Any]:
     """The record of a selection for a keypoint file's params: the search settings and, per object, the chosen bank
     indices, their families, the objective's value, the best start's value, which contender was kept ("search" or a
-    baseline's name) and, with a holdout, every contender's objective on the held-out segments."""
+    baseline's name) and, with a holdout, every contender's objective on the held-out segments and the search's own
+    subset (`search_indices`, where a baseline was kept instead)."""
     objs = sorted(int(o) for o in chosen)
     out: dict[str, Any] = {
         "objective": config.objective, "num_keypoints": config.num_keypoints, "beam": config.beam,
@@ -339,4 +341,6 @@ def selection_params(families: Sequence[str], chosen: Mapping[int, Selection], c
         "kept": {str(o): chosen[o].kept for o in objs}}
     if config.holdout > 0:
         out["holdout_values"] = {str(o): dict(chosen[o].holdout_values or {}) for o in objs}
+        out["search_indices"] = {str(o): (chosen[o].indices if chosen[o].search_indices is None
+                                          else chosen[o].search_indices).tolist() for o in objs}
     return out
