@@ -58,12 +58,21 @@ def test_noisy_poses_reach_opencvs_minimum(noise):
     assert np.abs(f.t - tr).max() < 0.5
 
 
-def test_refinement_converges_from_a_perturbed_start():
+@pytest.mark.parametrize("impl", ["numba", "numpy"])
+def test_refinement_converges_from_a_perturbed_start(impl):
+    if impl == "numba":
+        pytest.importorskip("numba")
     X, u, R, t = _problems(S=20, seed=2)
+    # per-problem intrinsics, one with skew: pixels made with each problem's own K
+    Ks = np.repeat(K[None], 20, 0)
+    Ks[3, 0, 1] = 2.5
+    Ks[7, :2, :] *= 1.3
+    cam = np.einsum("sij,snj->sni", R, X) + t[:, None]
+    u = np.stack([project(cam[s], Ks[s]) for s in range(20)])
     rng = np.random.default_rng(3)
     R0 = so3_exp(rng.normal(size=(20, 3)) * 0.05) @ R
     t0 = t + rng.normal(size=(20, 3)) * 10.0
-    Rf, tf = refine_pnp_lm(X, u, K, R0, t0, iterations=50)
+    Rf, tf = refine_pnp_lm(X, u, Ks, R0, t0, iterations=50, impl=impl)
     np.testing.assert_allclose(Rf, R, atol=1e-9)
     np.testing.assert_allclose(tf, t, atol=1e-6)
 

@@ -10,8 +10,9 @@ all problems beside it (`impl="numpy"`, the reference). From the same start it e
 solvePnPRefineLM, or a slightly lower point of it, since it iterates to a tighter tolerance
 (tests/test_pose_pnp_batch.py: never a higher cost, at most 1e-5 lower, poses within 0.05 deg and 0.5 mm at 3 px of
 noise; the ADD(S) of the selection's fits equal to 1e-3 wherever the pose is near). A badly posed problem (large
-noise, few points) may end in another local minimum from the same start: 1 in 240 at 10 px in
-benchmarks/bench_pnp.py, which measures the speed against one OpenCV call per problem (docs/performance.md).
+noise, few points) may end elsewhere from the same start: 3 of the 1080 problems of benchmarks/bench_pnp.py, all
+with 5 points (2 at a lower cost, 1 at a higher), which measures the speed against one OpenCV call per problem
+(docs/performance.md).
 
 The keypoint selection (keygnet.pose.selection) fits one pose per validation segment for every subset it scores;
 for vector voting the per-segment OpenCV calls were most of the search's time.
@@ -241,8 +242,8 @@ def solve_pnp_batch(object_points: np.ndarray, image_points: np.ndarray, K: np.n
 
 @functools.cache
 def _compiled():
-    """_lm_kernel compiled, serial (a problem takes microseconds: threads cost more than they save; measured in
-    benchmarks/bench_pnp.py), its helper _lm_cost compiled first (the kernel calls it as a global)."""
+    """_lm_kernel compiled, serial (a problem takes microseconds, less than handing work to threads), its helper
+    _lm_cost compiled first (the kernel calls it as a global)."""
     import numba
 
     from .. import jit
