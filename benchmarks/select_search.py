@@ -25,8 +25,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from keygnet.bench.data import split_data  # noqa: E402
+from keygnet.bench.keypoints import set_name  # noqa: E402
+from keygnet.bench.layout import RunLayout  # noqa: E402
 from keygnet.bench.presets import get_preset  # noqa: E402
-from keygnet.bench.selected import select_keypoints  # noqa: E402
+from keygnet.bench.selected import KIND, select_keypoints  # noqa: E402
 from keygnet.fileio import write_json  # noqa: E402
 from keygnet.keypoints.io import load_keypoints  # noqa: E402
 from keygnet.pose import pnp_batch  # noqa: E402
@@ -58,8 +60,9 @@ def main() -> int:
     if args.objects:
         obj_ids = obj_ids[: args.objects]
         val = val.subset(np.flatnonzero(np.isin(val.obj_ids, obj_ids)))
-    baselines = {k: load_keypoints(args.bench / "keypoints" / f"{args.scheme}_{k if k != 'heuristic' else 'fps'}.json"
-                                   ).keypoints for k in preset.select_baselines}
+    layout = RunLayout(args.bench)
+    baselines = {k: load_keypoints(layout.keypoint_file(args.scheme, set_name(args.scheme, k))).keypoints
+                 for k in preset.select_baselines}
     pnp_batch.solve_pnp_batch(np.zeros((1, 4, 3)) + np.eye(4, 3), np.zeros((1, 4, 2)), np.eye(3))  # compile first
     arms = {}
     for arm in ("batched", "per_segment"):
@@ -73,7 +76,7 @@ def main() -> int:
             pnp_batch.solve_pnp_batch = original
         arms[arm] = {"vote_s": kp.params["vote_s"], "select_s": kp.params["select_s"],
                      "indices": {str(o): list(v) for o, v in kp.params["indices"].items()}}
-    folder = load_keypoints(args.bench / "keypoints" / f"{args.scheme}_selected.json").params["indices"]
+    folder = load_keypoints(layout.keypoint_file(args.scheme, KIND)).params["indices"]
     same = arms["batched"]["indices"] == arms["per_segment"]["indices"]
     same_folder = all(list(folder[o]) == arms["batched"]["indices"][o] for o in arms["batched"]["indices"])
     ratio = arms["per_segment"]["select_s"] / arms["batched"]["select_s"]

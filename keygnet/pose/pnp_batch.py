@@ -102,10 +102,11 @@ def _jacobian(P: np.ndarray, z: np.ndarray, ab: np.ndarray, K: np.ndarray, w: np
 
 
 IMPLS: tuple[str, ...] = ("auto", "numba", "numpy")
+TOL = 1e-10  # refine_pnp_lm's default relative cost change at which a problem stops
 
 
 def refine_pnp_lm(object_points: np.ndarray, image_points: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                  valid: np.ndarray | None = None, iterations: int = 20, tol: float = 1e-10,
+                  valid: np.ndarray | None = None, iterations: int = 20, tol: float = TOL,
                   impl: str = "auto") -> tuple[np.ndarray, np.ndarray]:
     """Levenberg-Marquardt refinement of S poses on their squared reprojection errors, batched.
 
@@ -117,21 +118,33 @@ def refine_pnp_lm(object_points: np.ndarray, image_points: np.ndarray, K: np.nda
     damping grows past 1e10. impl: "numba" (a compiled loop over problems), "numpy" (the same steps as array
     operations over all problems at once: the reference), "auto" (numba where installed).
     """
-    from .. import jit
-
     if impl not in IMPLS:
         raise ValueError(f"refine_pnp_lm: impl {impl!r}; expected one of {', '.join(IMPLS)}")
     u = np.asarray(image_points, np.float64)
     S, N = u.shape[:2]
+    X, Kb = _broadcast(object_points, K, S, N)
+    w = np.ones((S, N), bool) if valid is None else np.asarray(valid, bool)
+    R = np.array(R, np.float64, copy=True).reshape(S, 3, 3)
+    t = np.array(t, np.float64, copy=True).reshape(S, 3)
+    return _refine(X, u, Kb, w, R, t, iterations, tol, impl)
+
+
+def _broadcast(object_points, K, S: int, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """Object points (S, N, 3) and intrinsics (S, 3, 3), float64; K checked to be a pinhole camera's."""
     X = np.broadcast_to(np.asarray(object_points, np.float64), (S, N, 3))
     Kb = np.broadcast_to(np.asarray(K, np.float64), (S, 3, 3))
     if not (np.allclose(Kb[:, 2], [0.0, 0.0, 1.0]) and np.all(Kb[:, 1, 0] == 0.0)):
         raise ValueError("refine_pnp_lm: K must be upper triangular with last row (0, 0, 1)")
-    R = np.array(R, np.float64, copy=True).reshape(S, 3, 3)
-    t = np.array(t, np.float64, copy=True).reshape(S, 3)
-    w = np.ones((S, N)) if valid is None else np.asarray(valid, bool).astype(np.float64)
+    return X, Kb
+
+
+def _refine(X, u, Kb, valid, R, t, iterations, tol, impl):
+    """refine_pnp_lm on checked arrays (R, t: float64 copies, refined in place): non-finite points are left out,
+    then the compiled loop or the numpy reference."""
+    from .. import jit
+
     finite = np.all(np.isfinite(u), -1) & np.all(np.isfinite(X), -1)
-    w = w * finite
+    w = (valid & finite).astype(np.float64)
     u = np.where(finite[..., None], u, 0.0)
     X = np.where(finite[..., None], X, 0.0)
     if impl == "numba" or (impl == "auto" and jit.available()):
@@ -200,8 +213,7 @@ def solve_pnp_batch(object_points: np.ndarray, image_points: np.ndarray, K: np.n
     if u.ndim != 3 or u.shape[-1] != 2:
         raise ValueError(f"image_points must be (S, N, 2), got {u.shape}")
     S, N = u.shape[:2]
-    X = np.broadcast_to(np.asarray(object_points, np.float64), (S, N, 3))
-    Kb = np.broadcast_to(np.asarray(K, np.float64), (S, 3, 3))
+    X, Kb = _broadcast(object_points, K, S, N)
     good = np.all(np.isfinite(u), -1) & np.all(np.isfinite(X), -1)
     if valid is not None:
         good &= np.asarray(valid, bool)
@@ -228,7 +240,7 @@ def solve_pnp_batch(object_points: np.ndarray, image_points: np.ndarray, K: np.n
     ok &= np.all(np.isfinite(R), (1, 2)) & np.all(np.isfinite(t), 1)
     if ok.any():
         idx = np.flatnonzero(ok)
-        R[idx], t[idx] = refine_pnp_lm(X[idx], u[idx], Kb[idx], R[idx], t[idx], good[idx], iterations)
+        R[idx], t[idx] = _refine(X[idx], u[idx], Kb[idx], good[idx], R[idx], t[idx], iterations, TOL, "auto")
     ok &= np.all(np.isfinite(R), (1, 2)) & np.all(np.isfinite(t), 1)
     z = X @ R[:, 2, :, None] + t[:, 2:3, None]  # (S, N, 1) depths
     zmed = np.full(S, -1.0)
@@ -237,7 +249,6 @@ def solve_pnp_batch(object_points: np.ndarray, image_points: np.ndarray, K: np.n
     R[~ok] = np.eye(3)
     t[~ok] = 0.0
     return PoseFits(R, t, ok)
-
 
 
 @functools.cache

@@ -176,7 +176,6 @@ def _fit(scheme: str, d: _ObjectData, cols: np.ndarray) -> tuple[np.ndarray, np.
 
     sch = get_scheme(scheme)
     v = d.voted[:, cols]
-    S = len(v)
     if sch.voted_dim == 3:
         good = np.all(np.isfinite(v), axis=-1)  # (S, k)
         ok = good.sum(1) >= 3
