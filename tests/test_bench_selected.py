@@ -7,12 +7,14 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from keygnet.bench import get_preset, run_bench
 from keygnet.bench.data import prepare_data
 from keygnet.bench.layout import RunLayout
 from keygnet.bench.selected import selection_costs, uses_selected
 from keygnet.errors import ConfigError
+from keygnet.fileio import read_json
 
 
 def _preset():
@@ -190,6 +192,43 @@ def test_baseline_sets_join_the_bank_and_are_kept_unless_beaten_on_the_held_out_
         if p["kept"][str(o)] == fam:  # the heuristic's own keypoints, from the bank's appended family
             assert p["families"][str(o)] == [fam] * 8
             np.testing.assert_allclose(sel[("offset", "selected")][o], fps[o], atol=1e-9)
+
+
+def test_siso_networks_of_objects_whose_keypoints_a_set_shares_are_copied_and_cost_nothing(tiny_run, tmp_path):
+    """A selected set that kept the heuristic's keypoints on an object trains no SISO network (nor refiner) for it:
+    the heuristic's finished one is copied, and the cost table leaves its seconds out."""
+    from keygnet.bench.data import split_data
+    from keygnet.bench.runner import BenchUnit, _Networks
+    from keygnet.bench.selected import cost_table
+    from keygnet.keypoints.io import load_keypoints
+    from keygnet.pose.regressor import reused_networks
+    from keygnet.pose.vote_targets import model_centres
+
+    run = tmp_path / "run"
+    _copy_data(tiny_run, run)
+    preset = _preset().with_overrides(modes=("siso",), refiner={"epochs": 1})
+    split = split_data(run, preset.data, preset.val_fraction, progress=False)
+    fps = dict(load_keypoints(run / "keypoints" / "offset_fps.json").keypoints)
+    same, moved = split.obj_ids[0], split.obj_ids[1:]
+    mixed = {o: fps[o] if o == same else fps[o] + 3.0 for o in split.obj_ids}
+    layout = RunLayout(run)
+    layout.make_dirs()
+    nets = _Networks(preset, split.train, split.val, {("offset", "heuristic"): fps, ("offset", "selected"): mixed},
+                     model_centres(split.dataset.models_info), split.scale, split.obj_ids, layout, False)
+    heur = nets.get(BenchUnit("offset", "heuristic", "siso", "dedicated", 0))
+    sel = nets.get(BenchUnit("offset", "selected", "siso", "dedicated", 0))
+    name = f"obj_{same:06d}"
+    for a, b in ((heur.run_dir, sel.run_dir), (RunLayout.refiner_dir(heur.run_dir), RunLayout.refiner_dir(sel.run_dir))):
+        assert reused_networks(b) == {name: str(a / name / "checkpoint.pt")}
+    assert reused_networks(heur.run_dir) == {}
+    for o in split.obj_ids:  # the copied network votes as the heuristic's; the others were trained on their own
+        ha, sa = heur.regressor.nets[f"obj_{o:06d}"].state_dict(), sel.regressor.nets[f"obj_{o:06d}"].state_dict()
+        assert all(torch.equal(ha[k], sa[k]) for k in ha) == (o == same)
+    rows = {r["keypoints"]: r for r in cost_table(run, preset)}
+    hist = read_json(sel.run_dir / "history.json")
+    rhist = read_json(RunLayout.refiner_dir(sel.run_dir) / "history.json")
+    own = sum(h[-1]["elapsed_s"] for d in (hist, rhist) for n, h in d.items() if n != name)
+    assert rows["selected"]["train_s"] == pytest.approx(own) and own > 0 and moved
 
 
 def test_preset_fields_of_the_selection_are_checked():

@@ -245,6 +245,40 @@ def test_checkpoint_resume_reproduces_an_uninterrupted_run(tmp_path):
         train_regressor(seg, moved, c, out_dir=tmp_path / "c", progress=False, resume=True)
 
 
+def test_siso_networks_of_shared_keypoints_are_copied_not_retrained(tmp_path):
+    from keygnet.pose.regressor import reused_networks
+
+    seg = tiny_segments(8)
+    c = cfg(mode="siso", epochs=2)
+    a = train_regressor(seg, KEYPOINTS, c, out_dir=tmp_path / "a", progress=False)
+    other = {1: KEYPOINTS[1], 2: KEYPOINTS[2] + 5.0}  # object 1's keypoints as a's, object 2's not
+    b = train_regressor(seg, other, c, out_dir=tmp_path / "b", progress=False, resume=True, reuse=[tmp_path / "a"])
+    src = str(tmp_path / "a" / "obj_000001" / "checkpoint.pt")
+    assert b.reused == {"obj_000001": src} and reused_networks(tmp_path / "b") == {"obj_000001": src}
+    fresh = train_regressor(seg, other, c, out_dir=tmp_path / "c", progress=False)  # what training would give
+    for name in ("obj_000001", "obj_000002"):
+        sb, sc = b.regressor.nets[name].state_dict(), fresh.regressor.nets[name].state_dict()
+        for k in sb:
+            torch.testing.assert_close(sb[k], sc[k], rtol=0, atol=0)
+    assert b.history["obj_000001"] == a.history["obj_000001"]  # the source's history, its training seconds
+    np.testing.assert_allclose(b.regressor.predict(seg), fresh.regressor.predict(seg), rtol=0, atol=0)
+    # nothing to copy: other settings (the seed), an unfinished source, other training segments, no out_dir
+    assert train_regressor(seg, other, cfg(mode="siso", epochs=2, seed=1), out_dir=tmp_path / "d", progress=False,
+                           reuse=[tmp_path / "a"]).reused == {}
+    train_regressor(seg, KEYPOINTS, c, out_dir=tmp_path / "e", progress=False, max_epochs_this_call=1)
+    assert train_regressor(seg, other, c, out_dir=tmp_path / "f", progress=False, reuse=[tmp_path / "e"]).reused == {}
+    assert train_regressor(seg.subset(np.arange(6)), other, c, out_dir=tmp_path / "g", progress=False,
+                           reuse=[tmp_path / "a"]).reused == {}
+    with pytest.raises(ConfigError, match="reuse needs out_dir"):
+        train_regressor(seg, other, c, progress=False, reuse=[tmp_path / "a"])
+    # the folder's own finished network is resumed, not recopied; a run that starts over forgets the copy
+    assert train_regressor(seg, other, c, out_dir=tmp_path / "b", progress=False, resume=True,
+                           reuse=[tmp_path / "a"]).reused == {"obj_000001": src}
+    (tmp_path / "a" / "obj_000001" / "checkpoint.pt").unlink()
+    assert train_regressor(seg, other, c, out_dir=tmp_path / "b", progress=False, reuse=[tmp_path / "a"]).reused == {}
+    assert reused_networks(tmp_path / "b") == {}
+
+
 def replace_threads(c):
     """The same run with a runtime-only setting changed (threads), which resume accepts."""
     from dataclasses import replace

@@ -277,25 +277,34 @@ class _Networks:
         run_dir = self.layout.network_dir(u.scheme, label, u.mode, u.design, u.seed)
         over = self.preset.confirm_regressor if u.design == "confirm" else None
         cfg = self.preset.regressor_config(u.scheme, u.mode, start, self.scale, u.seed, over)
-        reg, history, now = self._trained(run_dir, kps, cfg)
+        # a set's own networks: another set's network of the same design, mode and seed is the same network where
+        # the two sets' keypoints agree (a SISO object whose selected keypoints are the heuristic's): copied, not
+        # retrained (train_regressor checks settings, data and keypoints before it copies)
+        others = [] if u.design == "paired" else \
+            [self.layout.network_dir(u.scheme, set_name(u.scheme, k), u.mode, u.design, u.seed)
+             for k in self.preset.net_sets if k != u.kind]
+        reg, history, now = self._trained(run_dir, kps, cfg, others)
         net = _Network(reg, history, slices, run_dir, now)
         if self.preset.refiner is not None:
             rcfg = self.preset.regressor_config(u.scheme, u.mode, start, self.scale, u.seed,
                                                 {**(over or {}), **self.preset.refiner, "frame": "pose"})
-            net.refiner, _, rnow = self._trained(RunLayout.refiner_dir(run_dir), kps, rcfg)
+            net.refiner, _, rnow = self._trained(RunLayout.refiner_dir(run_dir), kps, rcfg,
+                                                 [RunLayout.refiner_dir(d) for d in others])
             net.trained_now = net.trained_now or rnow
         self.cache = {key: net}  # one network in memory at a time: units of a network are consecutive
         return net
 
-    def _trained(self, run_dir: Path, kps: Mapping[int, np.ndarray], cfg) -> tuple[Any, dict[str, list], bool]:
-        """The regressor of run_dir: read back when finished, else trained (resumed); and whether it trained now."""
+    def _trained(self, run_dir: Path, kps: Mapping[int, np.ndarray], cfg, reuse: list[Path]
+                 ) -> tuple[Any, dict[str, list], bool]:
+        """The regressor of run_dir: read back when finished, else trained (resumed; networks that a folder of
+        `reuse` holds finished are copied); and whether it trained now."""
         from ..pose.regressor import VoteRegressor, train_regressor
 
         if (run_dir / "regressor.pt").is_file() and (run_dir / "history.json").is_file():
             return VoteRegressor.load(run_dir / "regressor.pt", device=cfg.device), \
                 read_json(run_dir / "history.json"), False
         res = train_regressor(self.trn, kps, cfg, out_dir=run_dir, val=self.val, resume=True, progress=self.progress,
-                              obj_ids=self.obj_ids)
+                              obj_ids=self.obj_ids, reuse=reuse)
         write_json(run_dir / "history.json", res.history)
         return res.regressor, res.history, True
 

@@ -205,9 +205,11 @@ def _keygnet_seconds(run: Path) -> float:
 def cost_table(out: str | Path, preset: BenchPreset) -> list[dict[str, Any]]:
     """What each set of a run without a paired network cost, per scheme: {scheme, keypoints (the set's name),
     keypoints_s (making the set: KeyGNet's training, or the bank network + voting + search for the selected one),
-    train_s (its networks and refiners, every mode and seed), eval_s (voting, fitting, ICP and scoring of its units),
-    total_s}, and for the selected set `share_of` {set: its keypoints_s / that set's total_s}: what the bank and the
-    selection add, against the bench time of each set it could replace."""
+    train_s (its networks and refiners, every mode and seed, less those copied from another set's folder: a SISO
+    object whose keypoints another set shares), eval_s (voting, fitting, ICP and scoring of its units), total_s},
+    and for the selected set `share_of` {set: its keypoints_s / that set's total_s}: what the bank and the selection
+    add, against the bench time of each set it could replace."""
+    from ..pose.regressor.storage import reused_networks
     from .keypoints import set_name
 
     out = Path(out)
@@ -225,8 +227,9 @@ def cost_table(out: str | Path, preset: BenchPreset) -> list[dict[str, Any]]:
             else:
                 keypoints_s = 0.0
             train_s = 0.0
-            for hist in layout.set_histories(scheme, name):
-                train_s += float(sum(h[-1]["elapsed_s"] for h in read_json(hist).values() if h))
+            for hist in layout.set_histories(scheme, name):  # networks copied from another set cost nothing here
+                copied = reused_networks(hist.parent)
+                train_s += float(sum(h[-1]["elapsed_s"] for n, h in read_json(hist).items() if h and n not in copied))
             eval_s = 0.0
             for unit in layout.set_units(scheme, name):
                 icp = layout.unit_file(unit.stem, icp=True)

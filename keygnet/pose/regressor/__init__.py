@@ -57,14 +57,15 @@ from .features import (Inputs, image_rotations, input_channels, network_inputs, 
 from .inference import ServingNet, VoteRegressor
 from .network import MLPLayer, PointVoteNet, autocast, flat_votes, vote_error, vote_loss
 from .schedule import lr_factor
-from .storage import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, RegressorState, load_training_checkpoint, read_regressor,
-                      save_training_checkpoint, write_regressor)
+from .storage import (CHECKPOINT_FORMAT, CHECKPOINT_VERSION, REUSED_FILE, RegressorState, finished_checkpoint,
+                      load_training_checkpoint, read_regressor, reused_networks, save_training_checkpoint,
+                      write_regressor)
 from .training import RegressorTrainResult, constant_baseline_error, time_to_error, train_regressor
 
 __all__ = ["ARCHS", "Batch", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "FRAMES", "Inputs", "LOSSES", "MLPLayer", "NORMS",
-           "PRESETS", "PointVoteNet", "RUNTIME_KEYS", "RegressorConfig", "RegressorState", "RegressorTrainResult",
+           "PRESETS", "PointVoteNet", "REUSED_FILE", "RUNTIME_KEYS", "RegressorConfig", "RegressorState", "RegressorTrainResult",
            "SCHEDULES", "ServingNet", "TARGET_NORMS", "TrainingData", "VoteRegressor", "autocast", "constant_baseline_error",
-           "dataset_scale", "fit_target_stats", "flat_votes", "image_rotations", "input_channels",
+           "dataset_scale", "finished_checkpoint", "fit_target_stats", "flat_votes", "image_rotations", "input_channels",
            "load_training_checkpoint", "lr_factor", "make_batch", "network_inputs", "prepare_data", "read_regressor",
-           "regressor_preset", "save_training_checkpoint", "segment_channels", "segment_frames", "segment_normals",
+           "regressor_preset", "reused_networks", "save_training_checkpoint", "segment_channels", "segment_frames", "segment_normals",
            "time_to_error", "train_regressor", "vote_error", "vote_loss", "write_regressor"]

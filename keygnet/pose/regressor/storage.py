@@ -20,6 +20,8 @@ from .network import PointVoteNet
 CHECKPOINT_FORMAT = "keygnet-vote-regressor"
 CHECKPOINT_VERSION = 2  # 2: pointnet/dgcnn archs, target standardisation buffers (version 1 files are not readable)
 TRAINING_FORMAT = CHECKPOINT_FORMAT + "-training"
+#: in a training output folder: {network name: the finished checkpoint it was copied from} (`train_regressor(reuse=)`)
+REUSED_FILE = "reused.json"
 
 
 class RegressorState(NamedTuple):
@@ -69,13 +71,40 @@ def save_training_checkpoint(path: Path, state: Mapping[str, Any]) -> Path:
     return save_checkpoint(path, TRAINING_FORMAT, dict(state))
 
 
+def _settings(config: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in config.items() if k not in RUNTIME_KEYS}
+
+
 def load_training_checkpoint(path: Path, config: RegressorConfig, device: torch.device) -> dict:
     """Read a training checkpoint; ConfigError when it was written with other settings (runtime keys aside)."""
     st = load_checkpoint(path, TRAINING_FORMAT, device)
-    saved = {k: v for k, v in st.get("config", {}).items() if k not in RUNTIME_KEYS}
-    now = {k: v for k, v in config.to_json().items() if k not in RUNTIME_KEYS}
+    saved, now = _settings(st.get("config", {})), _settings(config.to_json())
     if saved != now:
         diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
         raise ConfigError(f"checkpoint {path} was written with other settings ({', '.join(diff)}); "
                           "use another output folder or do not resume")
     return st
+
+
+def finished_checkpoint(path: Path, config: RegressorConfig, data_id: str, total_steps: int) -> bool:
+    """Whether `path` holds a training checkpoint of the same network that has finished: the same settings (runtime
+    keys aside), the same training data (`data_id`: segments, validation segments, keypoints) and all `total_steps`
+    steps done. Such a network is the one training would give again (same seed, same batches), so it can be
+    copied instead. Unreadable or other files: False."""
+    if not Path(path).is_file():
+        return False
+    try:
+        st = load_checkpoint(path, TRAINING_FORMAT, torch.device("cpu"))
+    except (DataError, ConfigError):
+        return False
+    return (_settings(st.get("config", {})) == _settings(config.to_json()) and st.get("data_id") == data_id
+            and int(st.get("step", -1)) >= int(total_steps))
+
+
+def reused_networks(out_dir: str | Path) -> dict[str, str]:
+    """{network name: source checkpoint} of the networks `train_regressor(reuse=...)` copied into out_dir instead
+    of training them (empty when none)."""
+    from ...fileio import read_json
+
+    path = Path(out_dir) / REUSED_FILE
+    return {str(k): str(v) for k, v in read_json(path).items()} if path.is_file() else {}

@@ -15,6 +15,7 @@ from torch import nn
 
 from ...devices import resolve_device
 from ...errors import ConfigError, DataError
+from ...fileio import copy_file_atomic, write_json
 from ...segments import SegmentSet
 from ..augment import point_subsets, sample_augmentation
 from ..schemes import Scheme, get_scheme
@@ -25,16 +26,19 @@ from .config import RegressorConfig
 from .inference import VoteRegressor
 from .network import PointVoteNet, autocast, vote_error, vote_loss
 from .schedule import lr_factor
-from .storage import load_training_checkpoint, save_training_checkpoint
+from .storage import (REUSED_FILE, finished_checkpoint, load_training_checkpoint, reused_networks,
+                      save_training_checkpoint)
 
 
 @dataclass
 class RegressorTrainResult:
-    """The trained regressor and, per network, the history rows (epoch, step, train_loss, lr, elapsed_s, cpu_s,
-    and with validation data val_loss, val_err)."""
+    """The trained regressor; per network, the history rows (epoch, step, train_loss, lr, elapsed_s, cpu_s, and with
+    validation data val_loss, val_err); and the networks copied from a finished checkpoint elsewhere instead of
+    trained ({name: source checkpoint}, `train_regressor(reuse=...)`; their history is the source's)."""
 
     regressor: VoteRegressor
     history: dict[str, list[dict[str, float]]] = field(default_factory=dict)
+    reused: dict[str, str] = field(default_factory=dict)
 
 
 def time_to_error(history: Sequence[Mapping[str, float]], target: float, key: str = "val_err"
@@ -67,6 +71,14 @@ def constant_baseline_error(train: SegmentSet, val: SegmentSet, keypoints: Mappi
 
 def _checkpoint_path(out_dir: Path | None, name: str) -> Path | None:
     return None if out_dir is None else out_dir / name / "checkpoint.pt"
+
+
+def _budget(config: RegressorConfig, num_segments: int) -> tuple[int, int]:
+    """(steps per epoch, total steps) of a network trained on num_segments segments: full batches only (BatchNorm,
+    and equal step sizes), epochs of them, capped by max_steps."""
+    steps_per_epoch = max(1, num_segments // min(config.batch_size, num_segments))
+    total = config.epochs * steps_per_epoch
+    return steps_per_epoch, total if config.max_steps is None else min(total, int(config.max_steps))
 
 
 def _evaluate(net: PointVoteNet, data: TrainingData, config: RegressorConfig,
@@ -137,10 +149,7 @@ def _train_one(name: str, train: TrainingData, val: TrainingData | None, num_obj
     S, N = train.points.shape[:2]
     P = min(config.train_points, N)
     B = min(config.batch_size, S)
-    steps_per_epoch = max(1, S // B)  # full batches only (BatchNorm, and equal step sizes)
-    total_steps = config.epochs * steps_per_epoch
-    if config.max_steps is not None:
-        total_steps = min(total_steps, int(config.max_steps))
+    steps_per_epoch, total_steps = _budget(config, S)
     total_epochs = int(math.ceil(total_steps / steps_per_epoch))
     bar = tqdm(total=total_steps, initial=step, desc=f"train {config.scheme} {name}", unit="step",
                disable=not progress)
@@ -201,7 +210,8 @@ def _train_one(name: str, train: TrainingData, val: TrainingData | None, num_obj
 def train_regressor(train: SegmentSet, keypoints: Mapping[int, np.ndarray], config: RegressorConfig,
                     out_dir: str | Path | None = None, val: SegmentSet | None = None, resume: bool = False,
                     progress: bool = True, obj_ids: Sequence[int] | None = None,
-                    max_epochs_this_call: int | None = None) -> RegressorTrainResult:
+                    max_epochs_this_call: int | None = None,
+                    reuse: Sequence[str | Path] = ()) -> RegressorTrainResult:
     """Train the vote regressor of config.scheme on `train` segments for the model keypoints (K, 3) mm per object.
 
     keypoints must already include the anchor's centre where it uses one (`targets.scheme_keypoints`).
@@ -211,6 +221,11 @@ def train_regressor(train: SegmentSet, keypoints: Mapping[int, np.ndarray], conf
     written to out_dir/regressor.pt. max_epochs_this_call stops each network after that many more epochs (as if the
     run were killed; a time-boxed job calls again with resume=True to go on).
     obj_ids fixes the objects a MIMO network knows (default: those in `train`), and so its embedding table.
+    reuse: output folders of other runs (with out_dir only). A network that has no checkpoint here yet and whose
+    namesake there has finished with the same settings on the same data (`finished_checkpoint`: same segments,
+    validation segments and keypoints of its objects, so the same seed gives the same network) is copied instead
+    of trained, and listed in out_dir/reused.json and the result's `reused`. A SISO set that shares some objects'
+    keypoints with another set trains only the other objects' networks.
     """
     if len(train) == 0:
         raise DataError(None, "no training segments")
@@ -222,6 +237,9 @@ def train_regressor(train: SegmentSet, keypoints: Mapping[int, np.ndarray], conf
     out = None if out_dir is None else Path(out_dir)
     nets: dict[str, PointVoteNet] = {}
     history: dict[str, list[dict[str, float]]] = {}
+    if reuse and out is None:
+        raise ConfigError("reuse needs out_dir: a copied network is a checkpoint in the run's own folder")
+    reused = reused_networks(out) if out is not None else {}
     if config.mode == "mimo":
         groups = [("mimo", train, val, obj_ids)]
     else:
@@ -232,10 +250,23 @@ def train_regressor(train: SegmentSet, keypoints: Mapping[int, np.ndarray], conf
         torch.set_num_threads(config.num_threads)
     try:
         for name, tr, va, ids in groups:
+            data_id = _data_id(tr, va, keypoints, ids)
+            ckpt = _checkpoint_path(out, name)
+            copied = False
+            if out is not None and not (resume and ckpt.is_file()):  # nothing of its own to go on from
+                total = _budget(config, len(tr))[1]
+                src = next((Path(d) / name / "checkpoint.pt" for d in reuse
+                            if finished_checkpoint(Path(d) / name / "checkpoint.pt", config, data_id, total)), None)
+                copied = src is not None
+                if copied:
+                    copy_file_atomic(src, ckpt)
+                    reused[name] = str(src)
+                if copied or reused.pop(name, None) is not None:
+                    write_json(out / REUSED_FILE, reused)
             data_tr = prepare_data(tr, keypoints, ids, device, config)
             data_va = None if va is None or len(va) == 0 else prepare_data(va, keypoints, ids, device, config)
-            net, hist = _train_one(name, data_tr, data_va, len(ids), config, _checkpoint_path(out, name), resume,
-                                   progress, max_epochs_this_call, _data_id(tr, va, keypoints, ids))
+            net, hist = _train_one(name, data_tr, data_va, len(ids), config, ckpt, resume or copied,
+                                   progress, max_epochs_this_call, data_id)
             nets[name] = net
             history[name] = hist
     finally:
@@ -244,5 +275,5 @@ def train_regressor(train: SegmentSet, keypoints: Mapping[int, np.ndarray], conf
     reg = VoteRegressor(config, obj_ids, nets, used, history)
     if out is not None:
         reg.save(out / "regressor.pt")
-    return RegressorTrainResult(reg, history)
+    return RegressorTrainResult(reg, history, {k: v for k, v in reused.items() if k in nets})
 
