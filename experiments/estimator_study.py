@@ -10,7 +10,14 @@ RCVPose corners for radial: the heuristic set of the scheme), then on the synthe
 - the voted keypoint error (mm) and the pooled ADD(S) (< 0.1 d, ADI for the symmetric objects) of the poses.
 
 The test scenes are the bench's without its sensor model and distractors (as clean as the training scenes), so the
-table isolates the estimator.
+table isolates the estimator; `--test sensor` scores on the bench's own test scenes instead (its depth-sensor model
+and 2 distractors per image: where the competence gate of docs/bench.md is set), with networks trained apart
+(OUT/data_sensor, run folders ending in _sensor). `--device cuda` (or auto) trains and predicts on a GPU; the
+`paper*` variants are the `paper` bench preset's regressor (widths 64/128/256, global 1024, 1024 points, 100 epochs)
+for a GPU, the competence gate's check there:
+
+    python experiments/estimator_study.py --scheme offset --mode mimo --test sensor --device cuda \
+        --variants paper paper_refiner
 
 Usage (from the repository root; the data are generated once into OUT/data, each variant trains into OUT/<name>):
 
@@ -25,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import replace
 import sys
 import time
@@ -36,6 +44,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from experiments.common import DEFAULT_OUT  # noqa: E402
+from keygnet.bench.presets import PRESETS  # noqa: E402
 
 #: RegressorConfig overrides over the bench preset's regressor (keygnet.bench.presets PRESETS["small"].regressor)
 VARIANTS: dict[str, dict] = {
@@ -56,12 +65,20 @@ VARIANTS: dict[str, dict] = {
     "refiner45flip": {"frame": "pose", "pose_noise_deg": 45.0, "_stage1": "base", "_iterations": 4,
                       "_flips": True, "_network": "refiner45"},
     "refiner4x": {"epochs": 64, "frame": "pose", "pose_noise_deg": 20.0, "_stage1": "steps4x", "_iterations": 2},
+    # the paper bench preset's regressor (for a GPU) and its refiner (45 deg, 4 passes), as `keygnet bench --preset
+    # paper` trains them; paper_quarter: a quarter of its epochs
+    "paper": {**PRESETS["paper"].regressor},
+    "paper_refiner": {**PRESETS["paper"].regressor, **PRESETS["paper"].refiner, "frame": "pose", "_stage1": "paper",
+                      "_iterations": PRESETS["paper"].refiner_iterations},
+    "paper_quarter": {**PRESETS["paper"].regressor, "epochs": 25},
+    "smoke": {"epochs": 1, "max_steps": 3},  # a check of the script's path (its numbers mean nothing)
 }
 
 
-def study_data(out: Path, scheme: str, progress: bool = True):
-    """The bench small data (test scenes without its sensor model and distractors), its dataset, objects, the
-    scheme and the scheme's heuristic keypoints (as the bench's, keygnet.bench.keypoints) with the anchor's centre."""
+def study_data(out: Path, scheme: str, progress: bool = True, sensor: bool = False):
+    """The bench small data (test scenes without its sensor model and distractors; with `sensor`, as the bench makes
+    them), its dataset, objects, the scheme and the scheme's heuristic keypoints (as the bench's,
+    keygnet.bench.keypoints) with the anchor's centre."""
     from keygnet.bench.data import prepare_data
     from keygnet.bench.presets import PRESETS
     from keygnet.bop.dataset import BopDataset
@@ -70,8 +87,10 @@ def study_data(out: Path, scheme: str, progress: bool = True):
     from keygnet.pose.vote_targets import model_centres, scheme_keypoints
 
     preset = PRESETS["small"]
-    preset = replace(preset, data=replace(preset.data, test_sensor=False, test_distractors=0))
-    data = prepare_data(out / "data", preset.data, progress=progress)
+    if not sensor:
+        preset = replace(preset, data=replace(preset.data, test_sensor=False, test_distractors=0))
+    data = prepare_data(out / ("data_sensor" if sensor else "data"), preset.data, progress=progress,
+                        workers=min(8, os.cpu_count() or 1))
     ds = BopDataset(data.root)
     obj_ids = sorted(int(o) for o in data.train.object_ids)
     sch = get_scheme(scheme)
@@ -92,8 +111,10 @@ def shared_part(scheme: str, pred: np.ndarray, gt: np.ndarray) -> float | None:
     return None
 
 
-def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed: int) -> dict:
-    """Train (or resume) one variant and score it on the bench small test segments."""
+def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed: int, device: str = "cpu",
+                sensor: bool = False) -> dict:
+    """Train (or resume) one variant and score it on the bench small test segments (with `sensor`, the bench's own
+    sensor-model test scenes) on a device (cpu, cuda, auto)."""
     import torch
 
     from keygnet.bop.dataset import BopDataset
@@ -104,7 +125,7 @@ def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed
     from keygnet.pose.vote_targets import gt_keypoints_camera, segment_points_camera
 
     torch.set_num_threads(threads)
-    preset, data, ds, obj_ids, sch, kps = study_data(out, scheme)
+    preset, data, ds, obj_ids, sch, kps = study_data(out, scheme, sensor=sensor)
     k = len(next(iter(kps.values())))
     trn, val = data.train.split(preset.val_fraction, preset.data.seed)
     scale = dataset_scale(ds.models_info, obj_ids)
@@ -112,10 +133,10 @@ def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed
     def trained(variant: str):
         over = {k: v for k, v in VARIANTS[variant].items() if not k.startswith("_")}
         cfg = RegressorConfig(**{**preset.regressor, **over, "scheme": scheme, "mode": mode, "num_keypoints": k,
-                                 "scale_mm": scale, "seed": seed})
-        run = out / f"{scheme}_{mode}_{variant}_s{seed}"
+                                 "scale_mm": scale, "seed": seed, "device": device})
+        run = out / f"{scheme}_{mode}_{variant}_s{seed}{'_sensor' if sensor else ''}"
         if (run / "regressor.pt").is_file():  # finished: read back (its history is in the file)
-            reg = VoteRegressor.load(run / "regressor.pt")
+            reg = VoteRegressor.load(run / "regressor.pt", device=device)
             return RegressorTrainResult(reg, reg.history)
         return train_regressor(trn, kps, cfg, out_dir=run, val=val, resume=True, progress=True, obj_ids=obj_ids)
 
@@ -148,7 +169,8 @@ def run_variant(out: Path, name: str, scheme: str, mode: str, threads: int, seed
     targets = [t for t in tds.test_targets() if t.obj_id in obj_ids and (t.scene_id, t.im_id) in images]
     scores = evaluate_bop19(tds, poses.estimates(), split="test", targets=targets,
                             config=Bop19Config(errors=("mssd",)), progress=False)
-    row = {"variant": name, "scheme": scheme, "mode": mode, "seed": seed, "overrides": {k: v for k, v in VARIANTS[name].items()},
+    row = {"variant": name, "scheme": scheme, "mode": mode, "seed": seed, "test": "sensor" if sensor else "clean",
+           "device": device, "overrides": {k: v for k, v in VARIANTS[name].items()},
            "steps": steps, "train_s": round(train_s, 1), "wall_s": round(time.perf_counter() - t0, 1),
            "test_vote_err": vote_err, "shared": shared_part(scheme, pred, gt),
            "kp_err_mm": float(np.nanmean(poses.kp_err_mm)), "add_s": 100 * float(scores["add_s"]["recall_0.1d"]),
@@ -223,6 +245,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mode", default="mimo", choices=("siso", "mimo"))
     ap.add_argument("--variants", nargs="+", default=["base"])
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or auto (the networks' training and prediction)")
+    ap.add_argument("--test", default="clean", choices=("clean", "sensor"),
+                    help="clean: the bench's test scenes without the sensor model; sensor: as the bench scores them")
     ap.add_argument("--seed", type=int, default=0, help="training seed (the data seed is the preset's)")
     ap.add_argument("--list", action="store_true", help="print the variants and exit")
     ap.add_argument("--diagnose", nargs=2, metavar=("STAGE1", "REFINER"),
@@ -240,12 +265,13 @@ def main(argv: list[str] | None = None) -> int:
     if a.diagnose:
         diagnose(a.out, a.scheme, a.mode, a.diagnose[0], a.diagnose[1], a.seed)
         return 0
-    path = a.out / f"{a.scheme}_{a.mode}.json"
+    sensor = a.test == "sensor"
+    path = a.out / f"{a.scheme}_{a.mode}{'_sensor' if sensor else ''}.json"
     rows = json.loads(path.read_text()) if path.is_file() else []
     for v in a.variants:
         rows = [r for r in rows if not (r["variant"] == v and r["seed"] == a.seed)]
-        rows.append(run_variant(a.out, v, a.scheme, a.mode, a.threads, a.seed))
-        md = write_table(a.out, a.scheme, a.mode, rows)
+        rows.append(run_variant(a.out, v, a.scheme, a.mode, a.threads, a.seed, a.device, sensor))
+        md = write_table(a.out, a.scheme, a.mode + ("_sensor" if sensor else ""), rows)
         print(md.read_text(), flush=True)
     return 0
 
