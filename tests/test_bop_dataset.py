@@ -11,7 +11,7 @@ import trimesh
 from keygnet.bop import images as imgio
 from keygnet.bop.dataset import BopDataset
 from keygnet.bop.models import compute_model_info, read_model
-from keygnet.errors import DataError
+from keygnet.errors import ConfigError, DataError
 
 K_LM = [572.4114, 0.0, 325.2611, 0.0, 573.57043, 242.04899, 0.0, 0.0, 1.0]
 
@@ -137,6 +137,9 @@ def test_itodd_gray_and_tif(tmp_path):
     ("bad_pose", "'cam_R_m2c' must have 9 numbers"),
     ("metres", "looks like metres"),
     ("missing_split", "split folder not found"),
+    ("no_depth_scale", "image 1: missing 'depth_scale'"),
+    ("text_depth_scale", "'depth_scale' must be a number"),
+    ("unlisted_image", "image 0 of scene_gt.json is not listed"),
 ])
 def test_bad_input_names_the_file_and_problem(tmp_path, case, match):
     root = make_dataset(tmp_path / "ds")
@@ -146,6 +149,7 @@ def test_bad_input_names_the_file_and_problem(tmp_path, case, match):
         ds = BopDataset(root)
         if case == "missing_split":
             ds.split("train_pbr")
+        ds.split("test").scene(0).im_ids  # the listing: what `segments` walks
         rec = ds.split("test").scene(0).image(0)
         ds.model(2)
         rec.rgb()
@@ -156,7 +160,8 @@ def test_bad_input_names_the_file_and_problem(tmp_path, case, match):
         "missing_models": "models", "bad_json": "scene_gt.json", "unknown_obj": "scene_gt.json",
         "no_ply": "obj_000002.ply", "missing_rgb": "000000.png", "missing_mask": "000000_000001.png",
         "depth_dtype": "000000.png", "bad_pose": "scene_gt.json", "metres": "models_info.json",
-        "missing_split": "train_pbr",
+        "missing_split": "train_pbr", "no_depth_scale": "scene_camera.json", "text_depth_scale": "scene_camera.json",
+        "unlisted_image": "scene_camera.json",
     }[case]
     if case == "missing_models":
         shutil.rmtree(root / "models")
@@ -185,9 +190,30 @@ def test_bad_input_names_the_file_and_problem(tmp_path, case, match):
         info = json.loads((root / "models" / "models_info.json").read_text())
         info["1"]["diameter"] = 0.05
         (root / "models" / "models_info.json").write_text(json.dumps(info))
+    elif case in ("no_depth_scale", "text_depth_scale", "unlisted_image"):
+        cam = json.loads((sd / "scene_camera.json").read_text())
+        if case == "unlisted_image":  # in scene_gt.json, rgb/, depth/: skipping it would drop its instances
+            del cam["0"]
+        elif case == "no_depth_scale":  # a default of 1.0 would read LM-O's depth 10x too far
+            del cam["1"]["depth_scale"]
+        else:
+            cam["0"]["depth_scale"] = "0.1"
+        (sd / "scene_camera.json").write_text(json.dumps(cam))
     with pytest.raises(DataError, match=match) as exc:
         read()
     assert expected_file in str(exc.value)
+
+
+@pytest.mark.parametrize("name", ["../ds/test", "test/../test", "/abs", "", ".."])
+def test_a_split_name_is_one_folder_of_the_root(tmp_path, name, capsys):
+    from keygnet.cli import main
+
+    root = make_dataset(tmp_path / "ds")
+    with pytest.raises(ConfigError, match="split name"):
+        BopDataset(root).split(name)
+    assert main(["segments", str(root), "--split", name, "--out", str(tmp_path / "s.npz"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "split name" in err[0]
 
 
 def test_gt_info_count_mismatch_is_an_error(tmp_path):

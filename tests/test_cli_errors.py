@@ -119,6 +119,8 @@ CASES = {
                               ["max_images_per_scene"]),
     "segments-truncated-jpeg": (["segments", "{bop_jpeg}", "--split", "train_pbr", "--out", "{out}/s.npz",
                                  "--min-visible", "3", "--min-neighbors", "0", "--points", "8", "--quiet"], ["truncated JPEG"]),
+    "segments-split-escapes": (["segments", "{bop}", "--split", "../bop/test", "--out", "{out}/s.npz", "--quiet"],
+                               ["split name", "../bop/test"]),
     "segments-none-extracted": (["segments", "{bop}", "--split", "test", "--out", "{out}/s.npz",
                                  "--min-visible", "100000", "--quiet"], ["no segments"]),
     # keypoints
@@ -127,9 +129,15 @@ CASES = {
     "keypoints-truncated-ply": (["keypoints", "fps", "{ds_ply}", "--num", "3", "--samples", "200",
                                  "--out", "{out}/k.json"], ["truncated", "obj_000001.ply"]),
     "keypoints-unwritable": (["keypoints", "fps", "{ds}", "--num", "3", "--out", "{a_file}/k.json"], ["not a folder"]),
+    "keypoints-seed-negative": (["keypoints", "fps", "{ds}", "--num", "3", "--seed", "-1", "--out", "{out}/k.json"],
+                                ["--seed = -1", ">= 0"]),
+    "keypoints-model-surface-0": (["keypoints", "fps", "{ds}", "--num", "3", "--model-surface", "0",
+                                   "--out", "{out}/k.json"], ["--model-surface = 0", ">= 1"]),
     # analyze
     "analyze-string-coordinate": (["analyze", "{kp_string}", "--segments", "{seg}", "--out", "{out}/a", "--no-plots"],
                                   ["kp_string.json", "'12'"]),
+    "analyze-seed-negative": (["analyze", "{kp}", "--segments", "{seg}", "--out", "{out}/a", "--no-plots",
+                               "--seed", "-1"], ["--seed = -1", ">= 0"]),
     "analyze-max-segments-0": (["analyze", "{kp}", "--segments", "{seg}", "--out", "{out}/a", "--no-plots",
                                 "--max-segments", "0"], ["max_segments", ">= 1"]),
     "analyze-damaged-cache": (["analyze", "{kp}", "--segments", "{damaged_seg}", "--out", "{out}/a", "--no-plots"],
@@ -158,10 +166,16 @@ CASES = {
     "train-unwritable": (["train", "--segments", "{seg}", "--out", "{a_file}/r"], ["not a folder"]),
     # readout
     "readout-no-run": (["readout", "{out}/none", "--mode", "model", "--out", "{out}/k.json"], ["best.pt", "not found"]),
+    "readout-device": (["readout", "{out}/none", "--mode", "model", "--out", "{out}/k.json", "--device", "bogus"],
+                       ["--device bogus", "unknown device"]),
     # optimize
     "optimize-gamma": (["optimize", "--segments", "{seg}", "--vote", "radial", "--num-keypoints", "3", "--out",
                         "{out}/k.json", "--gamma", "-1"], ["gamma = -1"]),
+    "optimize-device": (["optimize", "--segments", "{seg}", "--vote", "radial", "--num-keypoints", "3", "--out",
+                         "{out}/k.json", "--device", "bogus"], ["--device bogus", "unknown device"]),
     # compare
+    "compare-device": (["compare", "--segments", "{seg}", "--out", "{out}/c", "--device", "bogus"],
+                       ["--device bogus", "unknown device"]),
     "compare-val-fraction": (["compare", "--segments", "{seg}", "--out", "{out}/c", "--val-fraction", "1"],
                              ["val_fraction", "in [0, 1)"]),
     "compare-num-keypoints": (["compare", "--segments", "{seg}", "--out", "{out}/c", "--num-keypoints", "2"],

@@ -290,6 +290,8 @@ def test_save_load_roundtrip(tmp_path):
     seg = tiny_segments(6)
     reg = train_regressor(seg, KEYPOINTS, cfg(scheme="radial", mode="siso", epochs=1), out_dir=tmp_path,
                           progress=False).regressor
+    with pytest.raises(ConfigError, match="votes for 4 keypoints per object; the keypoints given have 3"):
+        reg.predict(seg, {o: k[:3] for o, k in KEYPOINTS.items()})  # pose-estimate: exit 2, not a traceback
     loaded = VoteRegressor.load(tmp_path / "regressor.pt")
     assert loaded.config == reg.config and loaded.obj_ids == [1, 2]
     np.testing.assert_allclose(loaded.predict(seg), reg.predict(seg), atol=1e-6)

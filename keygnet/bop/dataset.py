@@ -130,7 +130,12 @@ def parse_scene_camera(data: Any, path: Path) -> dict[int, CameraInfo]:
         K = _floats(entry, "cam_K", 9, path, where).reshape(3, 3)
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise DataError(path, f"{where}: cam_K focal lengths must be positive")
-        ds = float(entry.get("depth_scale", 1.0))
+        if "depth_scale" not in entry:  # BOP requires it; a default would silently rescale the depth
+            raise DataError(path, f"{where}: missing 'depth_scale' (mm per raw depth unit, e.g. 0.1 for LM-O)")
+        ds = entry["depth_scale"]
+        if isinstance(ds, bool) or not isinstance(ds, (int, float)):
+            raise DataError(path, f"{where}: 'depth_scale' must be a number, found {ds!r}")
+        ds = float(ds)
         if not np.isfinite(ds) or ds <= 0:
             raise DataError(path, f"{where}: depth_scale must be positive, found {ds}")
         R_w2c = t_w2c = None
@@ -253,7 +258,10 @@ class BopDataset:
         return sorted(names, key=lambda n: (order.get(n, len(order)), n))
 
     def split(self, name: str) -> Split:
-        """One split by folder name (e.g. 'test', 'train_pbr')."""
+        """One split by folder name (e.g. 'test', 'train_pbr'): one folder of the root, never a path out of it."""
+        from ..validation import check_path_component
+
+        check_path_component(name, "split name (--split)")
         path = self.root / name
         if not path.is_dir():
             avail = ", ".join(self.splits()) or "none"
@@ -359,8 +367,15 @@ class Scene:
 
     @property
     def im_ids(self) -> list[int]:
-        """Image ids listed in scene_camera.json, sorted."""
-        return list(self.camera)
+        """Image ids listed in scene_camera.json, sorted. An image of scene_gt.json that scene_camera.json does not
+        list is an error (DataError naming scene_camera.json): skipping it would silently drop its instances."""
+        cams = self.camera
+        missing = sorted(set(self.gt) - set(cams))
+        if missing:
+            raise DataError(self.path / "scene_camera.json",
+                            f"image {missing[0]} of scene_gt.json is not listed"
+                            + (f" ({len(missing)} images)" if len(missing) > 1 else ""))
+        return list(cams)
 
     @functools.cached_property
     def color_dir(self) -> Path:

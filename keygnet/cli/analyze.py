@@ -41,7 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..analysis_report import analysis_report
     from ..fileio import check_writable
+    from ..validation import check_number
 
+    check_number("", "--seed", args.seed, 0, integer=True)
+    check_number("", "--model-surface", args.model_surface, 1, integer=True, allow_none=True)
     check_writable(args.out, directory=True)
 
     rep = analysis_report(args.keypoints, args.out, segments=args.segments, model_surface=args.model_surface,

@@ -57,8 +57,10 @@ def run(args: argparse.Namespace) -> int:
     from ..compare import CompareConfig, load_keygnet_sets, run_comparison
     from ..keypoints.io import load_keypoints
     from ..segments import SegmentSet, dataset_root_of
+    from ..devices import resolve_device
     from ..fileio import check_writable
 
+    resolve_device(args.device)  # a bad --device: one line, before any work
     check_writable(args.out, directory=True)
     seg = SegmentSet.load(args.segments)
     if args.test_segments:

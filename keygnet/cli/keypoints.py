@@ -69,7 +69,10 @@ def run(args: argparse.Namespace) -> int:
     from ..keypoints.scoring import model_surface_segments
     from ..segments import SegmentSet
     from ..fileio import check_writable
+    from ..validation import check_number
 
+    check_number("", "--seed", args.seed, 0, integer=True)
+    check_number("", "--model-surface", args.model_surface, 1, integer=True, allow_none=True)
     check_writable(args.out)
     ds = BopDataset(args.dataset)
     segments = None

@@ -57,6 +57,9 @@ def run(args: argparse.Namespace) -> int:
     seg = SegmentSet.load(args.segments)
     root = dataset_root_of(seg, args.dataset, args.segments)
     ds = BopDataset(root)
+    from ..devices import resolve_device
+
+    resolve_device(args.device)  # a bad --device: one line, before any work
     loss = LossConfig(vote_type=args.vote)
     apply_loss_arguments(loss, args)
     try:

@@ -27,8 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..keypoints.io import save_keypoints
     from ..train.readout import read_out_run
+    from ..devices import resolve_device
     from ..fileio import check_writable
 
+    resolve_device(args.device)  # a bad --device: one line, before any work
     check_writable(args.out)
     kp = read_out_run(args.run, args.mode, args.segments, args.dataset, args.checkpoint, args.device)
     path = save_keypoints(args.out, kp)

@@ -83,7 +83,8 @@ class VoteRegressor:
         if keypoints is not None and len(segments):
             kk = stack_keypoints(keypoints, segments.obj_ids).shape[1]
             if kk != c.num_keypoints:
-                raise ValueError(f"the regressor votes for {c.num_keypoints} keypoints, {kk} were given")
+                raise ConfigError(f"the regressor votes for {c.num_keypoints} keypoints per object; the keypoints "
+                                  f"given have {kk} (another keypoint file than the one it was trained on?)")
         S, N = len(segments), segments.num_points
         out = np.zeros(c.scheme_type.vote_shape(S, c.num_keypoints, N), np.float32)
         if S == 0:
