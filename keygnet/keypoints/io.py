@@ -127,19 +127,39 @@ def load_keypoints(path: str | Path, known_obj_ids: Iterable[int] | None = None,
     raw = data["keypoints"]
     if not isinstance(raw, dict) or not raw:
         raise DataError(path, "'keypoints' must map object ids to lists of [x, y, z]")
+    # header fields: optional, but when present what the file says must be what it is (a file that declares
+    # another frame, format or keypoint count is not read as if it did not)
+    checks = (("format", lambda v: v == FORMAT, f"{FORMAT!r}"), ("frame", lambda v: v == "bop_model",
+              "'bop_model' (keypoints in the BOP model frame)"),
+              ("format_version", lambda v: isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= FORMAT_VERSION,
+               f"an integer in [1, {FORMAT_VERSION}]"),
+              ("dataset", lambda v: v is None or isinstance(v, str), "a path string or null"),
+              ("method", lambda v: isinstance(v, str), "a string"),
+              ("vote_type", lambda v: v is None or isinstance(v, str), "a string or null"),
+              ("seed", lambda v: v is None or (isinstance(v, int) and not isinstance(v, bool)), "an integer or null"),
+              ("params", lambda v: v is None or isinstance(v, dict), "an object or null"))
+    for name, ok, want in checks:
+        if name in data and not ok(data[name]):
+            raise DataError(path, f"{name!r} is {data[name]!r}; it must be {want}")
     known = None if known_obj_ids is None else {int(i) for i in known_obj_ids}
-    kps = {}
+    kps: dict[int, np.ndarray] = {}
+    keys: dict[int, str] = {}
     for key, value in raw.items():
-        try:
-            obj_id = int(key)
-        except ValueError:
-            raise DataError(path, f"object id {key!r} is not an integer") from None
+        if not (key.isascii() and key.isdigit()):  # int() would take ' 5', '1_0' (10) and non-ASCII digits
+            raise DataError(path, f"object id {key!r} is not an integer")
+        obj_id = int(key)
+        if obj_id in keys:
+            raise DataError(path, f"object ids {keys[obj_id]!r} and {key!r} are the same object")
+        keys[obj_id] = key
         if known is not None and obj_id not in known:
             raise DataError(path, f"object id {obj_id} is not an object of the dataset (known: {sorted(known)})")
         kps[obj_id] = check_keypoints(value, f"object {obj_id}", path, min_count=min_count)
     counts = {len(v) for v in kps.values()}
     if len(counts) > 1:
         raise DataError(path, f"objects have different numbers of keypoints: {sorted(counts)}")
+    n = data.get("num_keypoints")
+    if n is not None and n != next(iter(counts)):
+        raise DataError(path, f"'num_keypoints' is {n!r} but the objects have {next(iter(counts))} keypoints each")
     return KeypointSet(kps, method=str(data.get("method", "unknown")), vote_type=data.get("vote_type"),
                        seed=data.get("seed"), dataset=data.get("dataset"), params=dict(data.get("params") or {}),
                        version=str(data.get("version", "")))
