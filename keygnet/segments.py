@@ -23,7 +23,7 @@ import zlib
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, NamedTuple, Sequence
+from typing import Any, Iterable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -155,11 +155,51 @@ class SegmentSet:
         for f in _ARRAY_FIELDS:
             if arrays[f].shape[0] != s[0]:
                 raise DataError(path, f"'{f}' has {arrays[f].shape[0]} rows but 'points' has {s[0]}")
-        if not np.all(np.isfinite(arrays["points"])):
-            raise DataError(path, "'points' contains NaN or infinite values")
+        _check_fields(path, arrays, meta)
         if s[0] == 0 and not allow_empty:
             raise DataError(path, "segment cache holds no segments")
         return cls(**arrays, meta=meta)
+
+
+#: per-segment shapes after the first axis (None: any length, the point count) and whether the field is an integer id
+_FIELD_SHAPES: dict[str, tuple[tuple[int | None, ...], bool]] = {
+    "points": ((None, 3), False), "colors": ((None, 3), False), "obj_ids": ((), True), "scene_ids": ((), True),
+    "im_ids": ((), True), "gt_ids": ((), True), "R_m2c": ((3, 3), False), "t_m2c": ((3,), False), "K": ((3, 3), False),
+    "n_visible": ((), False), "visib_fract": ((), False)}
+
+
+def _check_fields(path: Path, arrays: Mapping[str, np.ndarray], meta: Any) -> None:
+    """The contents of a segment cache's arrays (shapes, dtypes, finite values, rotations, intrinsics, colours in
+    [0, 1]) and its meta (a JSON object naming its dataset by a string): a DataError naming the file and field."""
+    N = arrays["points"].shape[1]
+    for f, (tail, integer) in _FIELD_SHAPES.items():
+        a = arrays[f]
+        want = tuple(N if d is None else d for d in tail)
+        if a.shape[1:] != want:
+            raise DataError(path, f"'{f}' must have shape (S{''.join(', ' + str(d) for d in want)}), found {a.shape}")
+        kind = np.integer if integer else np.number
+        if not np.issubdtype(a.dtype, kind) or a.dtype == np.bool_:
+            raise DataError(path, f"'{f}' must hold {'integers' if integer else 'numbers'}, found dtype {a.dtype}")
+        if not integer and not np.all(np.isfinite(a)):
+            raise DataError(path, f"'{f}' contains NaN or infinite values")
+    c = arrays["colors"]
+    if c.size and (c.min() < 0 or c.max() > 1):
+        raise DataError(path, f"'colors' must be in [0, 1] (found {c.min():g} to {c.max():g}; 0-255 values?)")
+    R = arrays["R_m2c"].astype(np.float64)
+    if len(R):
+        off = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        bad = np.flatnonzero((off > 1e-2) | (np.linalg.det(R) <= 0))  # real LM-O annotations are off by ~3e-3
+        if bad.size:
+            i = int(bad[0])
+            raise DataError(path, f"'R_m2c' of segment {i} is not a rotation (max |R^T R - I| = {off[i]:.3g}, "
+                                  f"det = {np.linalg.det(R[i]):.3g})")
+        K = arrays["K"]
+        if np.any(K[:, 0, 0] <= 0) or np.any(K[:, 1, 1] <= 0):
+            raise DataError(path, "'K' has a focal length <= 0")
+    if not isinstance(meta, dict):
+        raise DataError(path, f"'meta' must be a JSON object, found {type(meta).__name__}")
+    if meta.get("dataset") is not None and not isinstance(meta["dataset"], str):
+        raise DataError(path, f"meta 'dataset' must be a path string, found {meta['dataset']!r}")
 
 
 def dataset_root_of(segments: SegmentSet, override: str | Path | None = None,

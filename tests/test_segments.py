@@ -77,6 +77,37 @@ def test_load_rejects_bad_caches(tmp_path):
         SegmentSet.load(tmp_path / "junk.npz")
 
 
+def _with(z, **changes):
+    return {**z, **changes}
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda z: _with(z, R_m2c=np.where(np.arange(4)[:, None, None] == 0, np.nan, z["R_m2c"])), "'R_m2c' contains NaN"),
+    (lambda z: _with(z, R_m2c=z["R_m2c"].reshape(4, 9)), "'R_m2c' must have shape \\(S, 3, 3\\)"),
+    (lambda z: _with(z, R_m2c=z["R_m2c"] * 2.0), "'R_m2c' of segment 0 is not a rotation"),
+    (lambda z: _with(z, R_m2c=-z["R_m2c"]), "is not a rotation"),  # a reflection: det -1
+    (lambda z: _with(z, t_m2c=np.full((4, 3), np.inf)), "'t_m2c' contains NaN"),
+    (lambda z: _with(z, K=z["K"][:, :2]), "'K' must have shape"),
+    (lambda z: _with(z, K=z["K"] * 0.0), "focal length <= 0"),
+    (lambda z: _with(z, colors=z["colors"] * 255.0), "'colors' must be in \\[0, 1\\]"),
+    (lambda z: _with(z, points=z["points"].astype(str)), "'points' must hold numbers"),
+    (lambda z: _with(z, obj_ids=z["obj_ids"].astype(np.float64)), "'obj_ids' must hold integers"),
+    (lambda z: _with(z, meta=np.array(json.dumps([1, 2]))), "'meta' must be a JSON object"),
+    (lambda z: _with(z, meta=np.array(json.dumps({"dataset": 7}))), "meta 'dataset' must be a path string"),
+])
+def test_load_checks_every_field(tmp_path, change, match):
+    """What a damaged or hand-made cache would otherwise take into voting and fitting (tracebacks there, or silently
+    wrong poses): refused on load, naming the file and the field."""
+    s = random_set(4)
+    s.save(tmp_path / "ok.npz")
+    with np.load(tmp_path / "ok.npz") as z:
+        arrays = change({k: z[k] for k in z.files})
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(DataError, match=match) as exc:
+        SegmentSet.load(tmp_path / "bad.npz")
+    assert "bad.npz" in str(exc.value)
+
+
 def test_surface_distance_of_points_on_a_box():
     import trimesh
 
