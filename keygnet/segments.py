@@ -139,7 +139,10 @@ class SegmentSet:
         if not path.is_file():
             raise DataError(path, "segment cache not found (make one with `keygnet segments DATASET --split ... --out ...`)")
         try:
-            with np.load(path, allow_pickle=False) as z:
+            z = np.load(path, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):  # a .npy: one array, not the cache's archive
+                raise DataError(path, "not a segment cache: a single array (.npy), not an .npz archive")
+            with z:
                 missing = [f for f in _ARRAY_FIELDS if f not in z.files]
                 if missing:
                     raise DataError(path, f"not a segment cache: missing arrays {missing}")

@@ -72,6 +72,10 @@ def test_load_rejects_bad_caches(tmp_path):
     s.save(tmp_path / "nan.npz")
     with pytest.raises(DataError, match="NaN"):
         SegmentSet.load(tmp_path / "nan.npz")
+    np.save(tmp_path / "one.npy", np.zeros((2, 4, 3)))
+    (tmp_path / "one.npy").rename(tmp_path / "one.npz")
+    with pytest.raises(DataError, match="a single array"):
+        SegmentSet.load(tmp_path / "one.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(DataError, match="cannot read"):
         SegmentSet.load(tmp_path / "junk.npz")
