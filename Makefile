@@ -7,7 +7,7 @@ STAMP  := $(VENV)/.keygnet-installed
 # The CPU build of torch is installed first so that pip never resolves a multi-GB CUDA build.
 TORCH_SPEC ?= torch==2.13.0
 DEMO_OUT ?= demo_out
-PYTEST_ARGS ?= -n 2
+PYTEST_ARGS ?= -n 2 --dist loadgroup
 
 .PHONY: install demo test bench clean
 

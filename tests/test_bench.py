@@ -13,6 +13,10 @@ from keygnet.cli import main as cli_main
 from keygnet.errors import ConfigError
 from keygnet.pose.schemes import get_scheme
 
+# the tests of the tiny bench run share one worker (`make test` runs pytest with --dist loadgroup): the run takes
+# minutes and is a per-worker fixture, computed once per worker that runs one of its tests
+pytestmark = pytest.mark.xdist_group("tiny_run")
+
 REQUIRED = ("scheme", "keypoints", "mode", "obj_id", "add_s", "add_s_auc", "ar", "kp_err_mm", "train_s")
 
 

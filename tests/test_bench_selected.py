@@ -16,6 +16,10 @@ from keygnet.bench.selected import selection_costs, uses_selected
 from keygnet.errors import ConfigError
 from keygnet.fileio import read_json
 
+# the tests of the tiny bench run share one worker (`make test` runs pytest with --dist loadgroup): the run takes
+# minutes and is a per-worker fixture, computed once per worker that runs one of its tests
+pytestmark = pytest.mark.xdist_group("tiny_run")
+
 
 def _preset():
     return get_preset("tiny", schemes=("offset",)).with_overrides(
