@@ -80,7 +80,6 @@ def study_data(out: Path, scheme: str, progress: bool = True, sensor: bool = Fal
     them), its dataset, objects, the scheme and the scheme's heuristic keypoints (as the bench's,
     keygnet.bench.keypoints) with the anchor's centre."""
     from keygnet.bench.data import prepare_data
-    from keygnet.bench.presets import PRESETS
     from keygnet.bop.dataset import BopDataset
     from keygnet.keypoints.heuristics import heuristic_set
     from keygnet.pose.schemes import get_scheme

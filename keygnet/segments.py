@@ -191,11 +191,12 @@ def _check_fields(path: Path, arrays: Mapping[str, np.ndarray], meta: Any) -> No
     R = arrays["R_m2c"].astype(np.float64)
     if len(R):
         off = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
-        bad = np.flatnonzero((off > 1e-2) | (np.linalg.det(R) <= 0))  # real LM-O annotations are off by ~3e-3
+        det = np.linalg.det(R)
+        bad = np.flatnonzero((off > 1e-2) | (det <= 0))  # real LM-O annotations are off by ~3e-3
         if bad.size:
             i = int(bad[0])
             raise DataError(path, f"'R_m2c' of segment {i} is not a rotation (max |R^T R - I| = {off[i]:.3g}, "
-                                  f"det = {np.linalg.det(R[i]):.3g})")
+                                  f"det = {det[i]:.3g})")
         K = arrays["K"]
         if np.any(K[:, 0, 0] <= 0) or np.any(K[:, 1, 1] <= 0):
             raise DataError(path, "'K' has a focal length <= 0")

@@ -365,7 +365,7 @@ class Scene:
             return None
         return parse_scene_gt_info(read_json(p), p)
 
-    @property
+    @functools.cached_property
     def im_ids(self) -> list[int]:
         """Image ids listed in scene_camera.json, sorted. An image of scene_gt.json that scene_camera.json does not
         list is an error (DataError naming scene_camera.json): skipping it would silently drop its instances."""

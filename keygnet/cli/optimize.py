@@ -49,17 +49,16 @@ def run(args: argparse.Namespace) -> int:
     from ..optimize import INITS, OptimizeConfig, optimize_keypoints, optimized_keypoint_set
     from ..segments import SegmentSet, dataset_root_of
     from ..train.loss import LossConfig
+    from ..devices import resolve_device
     from ..fileio import check_writable
     from .train import apply_loss_arguments
 
+    resolve_device(args.device)  # a bad --device: one line, before any work
     check_writable(args.out)
 
     seg = SegmentSet.load(args.segments)
     root = dataset_root_of(seg, args.dataset, args.segments)
     ds = BopDataset(root)
-    from ..devices import resolve_device
-
-    resolve_device(args.device)  # a bad --device: one line, before any work
     loss = LossConfig(vote_type=args.vote)
     apply_loss_arguments(loss, args)
     try:
